@@ -120,8 +120,12 @@ def test_kiel_real_tremor_peak_frequencies():
 
 @pytest.mark.xfail(
     strict=True,
-    reason="the authors' table sits ~3 % below this data's spectral peaks for nearly every subject "
-    "(median ratio 1.03, also with Welch PSDs and every marker), which no peak picking fixes",
+    reason="the authors' frequencies are on a time base ~3 % slower than the recordings' own clocks: "
+    "for the 10 subjects whose OMC (340 Hz) and wrist-IMU (200 Hz) spectra peak on one line "
+    "(002 005 006 007 011 012 013 016 017 018, |OMC - IMU| <= 0.034 Hz) the table lists both "
+    "mocap_raw_freq and imu_raw_freq ~3 % lower (median ratio 1.034 OMC, 1.031 IMU over all 20); "
+    "a shift common to two independent clocks is no windowing or peak-picking effect, and the "
+    "script that wrote human_peaks_table.csv is not in JuliusWelzel/TremorComputerVision",
 )
 def test_kiel_within_0_2_hz_for_17_subjects():
     if not KIEL.is_dir():
