@@ -1,0 +1,658 @@
+"""The rigid background template: built from the video, fitted in every frame.
+
+The template is the 3D layout of the ``marker_count`` background markers,
+(m, 3) mm in the left-camera coordinates of the first good frame; marker ``i``
+keeps index ``i`` for the whole session. In every frame its pose is tracked
+from the previous frame (association of predicted projections to blobs in
+each camera, Kabsch, Gauss-Newton on the reprojection error), or found afresh
+from rigid distance invariants when there is no usable previous pose.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+import warnings
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from tremor import io, rigid, stereo
+from tremor.calibration import StereoRig
+
+_FAR = 1e9
+
+
+# ----------------------------------------------------------------- detections
+
+def blobs(detections: Mapping[str, Any], side: str, kind: str) -> dict[str, np.ndarray]:
+    """One camera's blobs of one kind from a detections mapping.
+
+    Accepts the nested groups read from detections.h5 (``d[side][kind]``) or
+    flat ``"side/kind"`` keys.
+
+    Returns
+    -------
+    dict
+        ``frame`` (n,) int and ``xy`` (n, 2) distorted px, sorted by frame.
+
+    Raises
+    ------
+    io.InputError
+        When the group or its ``frame``, ``x``, ``y`` arrays are missing.
+    """
+    group = detections.get(f"{side}/{kind}")
+    if group is None:
+        group = detections.get(side, {}).get(kind) if isinstance(detections.get(side), Mapping) else None
+    if group is None or not all(key in group for key in ("frame", "x", "y")):
+        raise io.InputError(f"detections: group {side}/{kind} with datasets frame, x, y is missing")
+    frame = np.asarray(group["frame"], dtype=int).ravel()
+    xy = np.column_stack([np.asarray(group["x"], float).ravel(), np.asarray(group["y"], float).ravel()])
+    order = np.argsort(frame, kind="stable")
+    return {"frame": frame[order], "xy": xy[order], "index": order}
+
+
+def frame_count(detections: Mapping[str, Any]) -> int:
+    """``n_frames`` of a detections mapping (else one past the last blob's frame)."""
+    if "n_frames" in detections:
+        return int(np.asarray(detections["n_frames"]).ravel()[0])
+    last = [blobs(detections, side, kind)["frame"].max(initial=-1)
+            for side in ("left", "right") for kind in ("background", "tool")]
+    return int(max(last)) + 1
+
+
+class _FrameBlobs:
+    """Undistorted and distorted blob centres of one camera, sliced per frame."""
+
+    def __init__(self, rig: StereoRig, detections, side: str, kind: str, n_frames: int):
+        found = blobs(detections, side, kind)
+        self.xy = found["xy"]
+        self.und = rig.undistort(self.xy, side) if len(self.xy) else np.zeros((0, 2))
+        self.start = np.searchsorted(found["frame"], np.arange(n_frames + 1))
+
+    def __call__(self, frame: int) -> slice:
+        return slice(self.start[frame], self.start[frame + 1])
+
+
+# ----------------------------------------------------------------- geometry
+
+def _pinholes(rig: StereoRig) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """(M, p) per camera: undistorted pixel ~ M @ x_left + p (homogeneous)."""
+    return (rig.K_left, np.zeros(3)), (rig.K_right @ rig.R, rig.K_right @ rig.T)
+
+
+def _pose_projections(cameras, template: np.ndarray, pose: np.ndarray):
+    """Undistorted projections (m, 2) of the posed template in each camera."""
+    points = rigid.apply(pose, template)
+    out = []
+    for M, p in cameras:
+        h = points @ M.T + p
+        out.append(h[:, :2] / h[:, 2:3])
+    return out
+
+
+def _associate(predicted: np.ndarray, observed: np.ndarray, gate_px: float) -> np.ndarray:
+    """(m,) index of the blob assigned to each predicted marker, -1 for none."""
+    assigned = np.full(len(predicted), -1)
+    if len(observed) == 0:
+        return assigned
+    distance = np.linalg.norm(predicted[:, None, :] - observed[None, :, :], axis=2)
+    cost = np.where(distance <= gate_px, distance, _FAR)
+    rows, cols = linear_sum_assignment(cost)
+    ok = cost[rows, cols] < _FAR
+    assigned[rows[ok]] = cols[ok]
+    return assigned
+
+
+def _refine_pose(cameras, template, pose, obs_left, obs_right, iterations):
+    """Gauss-Newton on the reprojection error in both cameras.
+
+    Hand-written because ``least_squares`` costs ~1 ms per call, more than the
+    whole per-frame budget; the 6x6 normal equations are tiny. The pose is
+    updated as ``exp(w) @ pose + t``.
+
+    obs_left, obs_right : (m, 2) undistorted px, NaN where unobserved.
+    """
+    seen = [np.flatnonzero(np.isfinite(obs[:, 0])) for obs in (obs_left, obs_right)]
+    marker = np.concatenate(seen)
+    M = np.concatenate([np.broadcast_to(Mc, (len(s), 3, 3)) for (Mc, _), s in zip(cameras, seen)])
+    p = np.concatenate([np.broadcast_to(pc, (len(s), 3)) for (_, pc), s in zip(cameras, seen)])
+    observed = np.concatenate([obs_left[seen[0]], obs_right[seen[1]]])
+    source = template[marker]
+    for _ in range(iterations):
+        y = source @ pose[:3, :3].T + pose[:3, 3]
+        h = np.einsum("nij,nj->ni", M, y) + p
+        uv = h[:, :2] / h[:, 2:3]
+        d_uv = (M[:, :2, :] - uv[:, :, None] * M[:, 2:3, :]) / h[:, 2, None, None]
+        J = np.concatenate([_cross(y[:, None, :], d_uv), d_uv], axis=2).reshape(-1, 6)
+        try:
+            step = np.linalg.solve(J.T @ J, J.T @ (observed - uv).ravel())
+        except np.linalg.LinAlgError:
+            break
+        update = np.eye(4)
+        update[:3, :3] = cv2.Rodrigues(step[:3])[0]
+        update[:3, 3] = step[3:]
+        pose = update @ pose
+        # GN converges quadratically: after a step this small the next is far below the noise.
+        if np.abs(step[:3]).max() < 1e-3 and np.abs(step[3:]).max() < 0.05:
+            break
+    return pose
+
+
+def _cross(y: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """``y x a`` (broadcast, last axis): the rotation columns of a pose Jacobian.
+
+    ``d(exp(w) y)/dw = -[y]x``, so a row ``a`` of d(pixel)/dy gives ``y x a``;
+    written out because ``np.cross`` costs more than the rest of a GN step.
+    """
+    return np.stack([y[..., 1] * a[..., 2] - y[..., 2] * a[..., 1],
+                     y[..., 2] * a[..., 0] - y[..., 0] * a[..., 2],
+                     y[..., 0] * a[..., 1] - y[..., 1] * a[..., 0]], axis=-1)
+
+
+def _kabsch_batch(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(h, 4, 4) rigid transforms taking source (h, k, 3) onto target (h, k, 3).
+
+    Batched version of :func:`rigid.fit_rigid` (one SVD call for thousands of
+    RANSAC hypotheses).
+    """
+    src_mean = source.mean(1, keepdims=True)
+    dst_mean = target.mean(1, keepdims=True)
+    covariance = (target - dst_mean).transpose(0, 2, 1) @ (source - src_mean)
+    u, _, vt = np.linalg.svd(covariance)
+    reflection = np.sign(np.linalg.det(u @ vt))
+    u[:, :, 2] *= np.where(reflection == 0, 1.0, reflection)[:, None]
+    rotation = u @ vt
+    transform = np.zeros((len(source), 4, 4))
+    transform[:, :3, :3] = rotation
+    transform[:, :3, 3] = dst_mean[:, 0] - np.einsum("hij,hj->hi", rotation, src_mean[:, 0])
+    transform[:, 3, 3] = 1.0
+    return transform
+
+
+def correspond_rigid(
+    template: np.ndarray,
+    points: np.ndarray,
+    *,
+    tolerance_mm: float = 0.5,
+    n_triplets: int = 300,
+    max_hypotheses: int = 4000,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pose and correspondence of a rigid template among unlabelled 3D points.
+
+    RANSAC over triplets: every triplet of points is compared, by its three
+    side lengths, with every triplet of template markers; each consistent
+    pair of triplets gives a pose (Kabsch), scored by how many template
+    markers it brings within ``tolerance_mm`` of a point.
+
+    Parameters
+    ----------
+    template : (m, 3) ndarray
+        mm.
+    points : (k, 3) ndarray
+        Triangulated blobs of one frame, mm; spurious points and missing
+        markers allowed.
+    tolerance_mm : float
+        Side-length and inlier tolerance, mm.
+    n_triplets : int
+        Point triplets tried at most.
+    max_hypotheses : int
+        Triplet correspondences scored at most (a random subset beyond).
+
+    Returns
+    -------
+    pose : (4, 4) ndarray
+        Template -> points (all NaN when no consistent triplet exists).
+    assigned : (m,) int ndarray
+        Index of the point matched to each marker, -1 for none.
+    """
+    m, k = len(template), len(points)
+    failed = np.full((4, 4), np.nan), np.full(m, -1)
+    if k < 3 or m < 3:
+        return failed
+    rng = np.random.default_rng(seed)
+    point_triplets = np.array([(a, b, c) for a in range(k) for b in range(a + 1, k) for c in range(b + 1, k)])
+    if len(point_triplets) > n_triplets:
+        point_triplets = point_triplets[rng.choice(len(point_triplets), n_triplets, replace=False)]
+    template_triplets = np.array([(a, b, c) for a in range(m) for b in range(m) for c in range(m)
+                                  if a != b and b != c and a != c])
+
+    def sides(xyz, triplets):
+        a, b, c = xyz[triplets[:, 0]], xyz[triplets[:, 1]], xyz[triplets[:, 2]]
+        return np.column_stack([np.linalg.norm(a - b, axis=1), np.linalg.norm(a - c, axis=1),
+                                np.linalg.norm(b - c, axis=1)])
+
+    consistent = (np.abs(sides(points, point_triplets)[:, None, :]
+                         - sides(template, template_triplets)[None, :, :]) <= tolerance_mm).all(2)
+    i_point, i_template = np.nonzero(consistent)
+    if len(i_point) == 0:
+        return failed
+    if len(i_point) > max_hypotheses:
+        keep = rng.choice(len(i_point), max_hypotheses, replace=False)
+        i_point, i_template = i_point[keep], i_template[keep]
+    poses = _kabsch_batch(template[template_triplets[i_template]], points[point_triplets[i_point]])
+    posed = np.einsum("hij,mj->hmi", poses[:, :3, :3], template) + poses[:, None, :3, 3]
+    nearest = np.linalg.norm(posed[:, :, None, :] - points[None, None, :, :], axis=3).min(2)
+    inlier = nearest <= tolerance_mm
+    score = inlier.sum(1) - np.where(inlier, nearest, 0).sum(1) / (tolerance_mm * m)
+    best = poses[np.argmax(score)]
+    distance = np.linalg.norm(rigid.apply(best, template)[:, None] - points[None], axis=2)
+    cost = np.where(distance <= tolerance_mm, distance, _FAR)
+    rows, cols = linear_sum_assignment(cost)
+    assigned = np.full(m, -1)
+    ok = cost[rows, cols] < _FAR
+    assigned[rows[ok]] = cols[ok]
+    matched = assigned >= 0
+    if matched.sum() < 3:
+        return failed
+    pose, inliers = rigid.fit_rigid_robust(template[matched], points[assigned[matched]], inlier_mm=tolerance_mm)
+    assigned[np.flatnonzero(matched)[~inliers]] = -1
+    return pose, assigned
+
+
+# ----------------------------------------------------------------- template
+
+def _stereo_points(rig, left: _FrameBlobs, right: _FrameBlobs, frame: int, max_epipolar_px: float):
+    """Triangulated epipolar pairs of one frame's blobs, (k, 3) mm.
+
+    The disparity gate is tight (depths 0.85..1.2 x the working distance):
+    markers in a row along the epipolar lines otherwise pair with their
+    neighbours' blobs.
+    """
+    sl, sr = left(frame), right(frame)
+    low, high = stereo.disparity_range(rig, depth_factors=(0.85, 1.2))
+    pairs = stereo.match_epipolar(rig, left.und[sl], right.und[sr], max_epipolar_px=max_epipolar_px,
+                                  min_disparity_px=low, max_disparity_px=high, undistorted=True)
+    return stereo.triangulate(rig, left.und[sl][pairs[:, 0]], right.und[sr][pairs[:, 1]], undistorted=True)
+
+
+def build_template(
+    rig: StereoRig,
+    detections: Mapping[str, Any],
+    marker_count: int,
+    *,
+    reference_px: tuple[np.ndarray, np.ndarray] | None = None,
+    max_frames: int = 40,
+    max_epipolar_px: float = 2.0,
+    tolerance_mm: float = 0.5,
+    kind: str = "background",
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The background markers' 3D layout, from the frames that show them all.
+
+    The first frame with at least ``marker_count`` stereo pairs gives a
+    provisional layout; up to ``max_frames`` such frames spread over the
+    video are put into correspondence with it (:func:`correspond_rigid`);
+    the ``marker_count`` points matched most often are the markers (a
+    spurious blob is not rigidly consistent across frames), and their
+    positions are averaged over the frames after rigid alignment
+    (two rounds of generalised Procrustes).
+
+    Parameters
+    ----------
+    rig : StereoRig
+    detections : mapping
+        As read from detections.h5.
+    marker_count : int
+        Background markers on the rigid object.
+    reference_px : (left (m, 2), right (m, 2)), optional
+        Distorted pixels of the markers in one stereo view showing all of
+        them (e.g. the blobs of template_left.png / template_right.png, in
+        full-frame coordinates); used as the provisional layout instead of the
+        first good video frame.
+    max_frames : int
+        Good frames averaged at most.
+    max_epipolar_px, tolerance_mm : float
+        Stereo matching gate (px) and rigid-consistency tolerance (mm).
+
+    Returns
+    -------
+    template : (marker_count, 3) ndarray
+        mm, left-camera coordinates of the reference frame.
+    info : dict
+        ``reference_frame`` (-1 for ``reference_px``), ``frames_used`` (list),
+        ``rms_mm`` (scatter of the aligned frames about the template).
+
+    Raises
+    ------
+    io.InputError
+        When no frame (nor the reference view) shows all markers in both
+        cameras, or the frames disagree.
+    """
+    n_frames = frame_count(detections)
+    left = _FrameBlobs(rig, detections, "left", kind, n_frames)
+    right = _FrameBlobs(rig, detections, "right", kind, n_frames)
+    # A frame can show all markers only if both cameras have enough blobs.
+    possible = np.flatnonzero((np.diff(left.start) >= marker_count) & (np.diff(right.start) >= marker_count))
+    good, clouds = [], []
+    best_count, best_frame = 0, -1
+    for frame in possible:
+        points = _stereo_points(rig, left, right, frame, max_epipolar_px)
+        if len(points) > best_count:
+            best_count, best_frame = len(points), int(frame)
+        if len(points) >= marker_count:
+            good.append(int(frame))
+            clouds.append(points)
+    if reference_px is not None:
+        provisional = stereo.triangulate(rig, *reference_px)
+        reference_frame = -1
+    elif clouds:
+        # The least cluttered good frame among the first few is the cleanest reference.
+        first = int(np.argmin([len(c) for c in clouds[:10]]))
+        provisional, reference_frame = clouds[first], good[first]
+    else:
+        seen = f"at most {best_count} (frame {best_frame})" if best_frame >= 0 else "none"
+        raise io.InputError(
+            f"detections: no frame shows all {marker_count} background markers in both cameras "
+            f"(stereo pairs seen: {seen}); provide Color_Markers/Background/template_left.png and "
+            "template_right.png, or check background.marker_count in session.yaml"
+        )
+    chosen = np.unique(np.linspace(0, len(clouds) - 1, min(max_frames, len(clouds))).round().astype(int)) \
+        if clouds else np.zeros(0, int)
+    k = len(provisional)
+    aligned = np.full((len(chosen), k, 3), np.nan)
+    for row, index in enumerate(chosen):
+        pose, assigned = correspond_rigid(provisional, clouds[index], tolerance_mm=tolerance_mm)
+        if np.isfinite(pose).all():
+            hit = assigned >= 0
+            aligned[row, hit] = rigid.apply(np.linalg.inv(pose), clouds[index][assigned[hit]])
+    hits = np.isfinite(aligned[:, :, 0]).sum(0)
+    if reference_px is not None and k == marker_count and len(chosen) == 0:
+        return provisional, {"reference_frame": -1, "frames_used": [], "rms_mm": float("nan")}
+    markers = np.sort(np.argsort(-hits, kind="stable")[:marker_count])
+    if k < marker_count or hits[markers].min() < max(1, 0.5 * len(chosen)):
+        raise io.InputError(
+            f"detections: the {len(chosen)} frames that show {marker_count} or more background blobs in both "
+            f"cameras do not agree on one rigid layout of {marker_count} markers; check "
+            "background.marker_count in session.yaml or provide the template images"
+        )
+    template = provisional[markers]
+    frames = aligned[:, markers]
+    complete = np.isfinite(frames[:, :, 0]).all(1)
+    for _ in range(2):
+        for row in np.flatnonzero(complete):
+            frames[row] = rigid.apply(rigid.fit_rigid(frames[row], template), frames[row])
+        template = frames[complete].mean(0) if complete.any() else template
+    rms = float(np.sqrt(np.mean(np.sum((frames[complete] - template) ** 2, axis=2)))) if complete.any() else np.nan
+    used = [good[i] for i in chosen[complete]]
+    return template, {"reference_frame": reference_frame, "frames_used": used, "rms_mm": rms}
+
+
+# ----------------------------------------------------------------- fitting
+
+def fit_background(
+    rig: StereoRig,
+    detections: Mapping[str, Any],
+    template: np.ndarray,
+    *,
+    gate_px: float = 25.0,
+    tight_gate_px: float = 3.0,
+    reject_px: float = 1.5,
+    min_markers: int = 3,
+    max_rms_px: float = 1.5,
+    gauss_newton_steps: int = 3,
+    max_epipolar_px: float = 2.0,
+    tolerance_mm: float = 0.5,
+    kind: str = "background",
+) -> dict[str, np.ndarray]:
+    """Fit the template in every frame; every marker gets an image position.
+
+    Per frame: predict the pose from the previous fitted frame; assign blobs
+    to predicted projections within ``gate_px`` in each camera (Hungarian);
+    Kabsch on the markers seen in both cameras (outliers rejected); assign
+    again within ``tight_gate_px`` at that pose; Gauss-Newton on the
+    reprojection error of every assigned blob in both cameras, dropping
+    blobs off by more than ``reject_px``. Without a usable previous pose
+    (frame 0, after a failed frame, or when tracking fails) the pose comes
+    from :func:`correspond_rigid` on the frame's triangulated stereo pairs.
+
+    Parameters
+    ----------
+    rig : StereoRig
+    detections : mapping
+        As read from detections.h5.
+    template : (m, 3) ndarray
+        From :func:`build_template`, mm.
+    gate_px : float
+        Largest distance of a blob from its predicted marker, px (covers the
+        microscope's motion between frames).
+    tight_gate_px, reject_px : float
+        Association gate at the estimated pose, and largest reprojection
+        residual of a blob kept in the fit, px.
+    min_markers : int
+        Fewer markers seen in both cameras: the frame is not fitted.
+    max_rms_px : float
+        Larger RMS reprojection error of the fit: the frame is not fitted.
+    gauss_newton_steps : int
+        Reprojection refinement steps at most (0: Kabsch on triangulated
+        markers only); they stop once the update is negligible.
+
+    Returns
+    -------
+    dict
+        ``background`` (n_frames, m, 3) mm, left-camera coordinates of each
+        frame, triangulated from ``background_px_left/right``
+        (n_frames, m, 2) distorted px: the assigned blob where observed, else
+        the fitted template's projection; ``background_observed_left/right``
+        (n_frames, m) bool; ``background_fitted`` (n_frames, m, 3) the posed
+        template; ``background_pose`` (n_frames, 4, 4) template -> frame;
+        ``background_fit_ok`` (n_frames,) bool; ``background_rms_px``
+        (n_frames,). NaN where the fit failed.
+    """
+    template = np.asarray(template, dtype=float)
+    m = len(template)
+    n_frames = frame_count(detections)
+    left = _FrameBlobs(rig, detections, "left", kind, n_frames)
+    right = _FrameBlobs(rig, detections, "right", kind, n_frames)
+    poses = np.full((n_frames, 4, 4), np.nan)
+    rms = np.full(n_frames, np.nan)
+    index_left = np.full((n_frames, m), -1)
+    index_right = np.full((n_frames, m), -1)
+    cameras = _pinholes(rig)
+    settings = dict(tight_gate_px=tight_gate_px, reject_px=reject_px, min_markers=min_markers,
+                    max_rms_px=max_rms_px, steps=gauss_newton_steps)
+    previous = None
+    for frame in range(n_frames):
+        sl, sr = left(frame), right(frame)
+        obs_left, obs_right = left.und[sl], right.und[sr]
+        result = None
+        if previous is not None:
+            result = _track(rig, cameras, template, previous, obs_left, obs_right, gate_px, **settings)
+        if result is None:
+            points = _stereo_points(rig, left, right, frame, max_epipolar_px)
+            start, _ = correspond_rigid(template, points, tolerance_mm=tolerance_mm)
+            if np.isfinite(start).all():
+                result = _settle(rig, cameras, template, start, obs_left, obs_right, **settings)
+        if result is None:
+            previous = None
+            continue
+        previous, index_left[frame], index_right[frame], rms[frame] = result
+        poses[frame] = previous
+        index_left[frame][index_left[frame] >= 0] += sl.start
+        index_right[frame][index_right[frame] >= 0] += sr.start
+
+    ok = np.isfinite(poses[:, 0, 0])
+    fitted = np.einsum("fij,mj->fmi", poses[:, :3, :3], template) + poses[:, None, :3, 3]
+    flat = fitted.reshape(-1, 3)
+    px = {}
+    for side, found, index in (("left", left, index_left), ("right", right, index_right)):
+        projected = np.full((n_frames * m, 2), np.nan)
+        valid = np.isfinite(flat[:, 0])
+        projected[valid] = rig.project(flat[valid], side)
+        projected = projected.reshape(n_frames, m, 2)
+        observed = index >= 0
+        projected[observed] = found.xy[index[observed]]
+        px[side] = (projected, observed)
+    background = stereo.triangulate(rig, px["left"][0].reshape(-1, 2), px["right"][0].reshape(-1, 2))
+    failed = n_frames - int(ok.sum())
+    if failed:
+        first = np.flatnonzero(~ok)[:5].tolist()
+        warnings.warn(
+            f"background template not fitted in {failed} of {n_frames} frames (first: {first}); "
+            f"fewer than {min_markers} markers found in both cameras there: those frames are NaN",
+            stacklevel=2,
+        )
+    return {
+        "background": background.reshape(n_frames, m, 3),
+        "background_px_left": px["left"][0],
+        "background_px_right": px["right"][0],
+        "background_observed_left": px["left"][1],
+        "background_observed_right": px["right"][1],
+        "background_fitted": fitted,
+        "background_pose": poses,
+        "background_fit_ok": ok,
+        "background_rms_px": rms,
+    }
+
+
+def _track(rig, cameras, template, previous, obs_left, obs_right, gate_px, **settings):
+    """Pose from the previous frame's pose, or None when tracking fails."""
+    min_markers = settings["min_markers"]
+    predicted_left, predicted_right = _pose_projections(cameras, template, previous)
+    a_left = _associate(predicted_left, obs_left, gate_px)
+    a_right = _associate(predicted_right, obs_right, gate_px)
+    both = (a_left >= 0) & (a_right >= 0)
+    if both.sum() < min_markers:
+        return None
+    offset = np.concatenate([np.linalg.norm(predicted_left - _gather(obs_left, a_left), axis=1),
+                             np.linalg.norm(predicted_right - _gather(obs_right, a_right), axis=1)])
+    if np.nanmax(offset) <= settings["tight_gate_px"]:
+        # Little motion: the tight association at this pose would be the same.
+        return _settle(rig, cameras, template, previous, obs_left, obs_right, assigned=(a_left, a_right),
+                       **settings)
+    xyz = stereo.triangulate(rig, obs_left[a_left[both]], obs_right[a_right[both]], undistorted=True)
+    pose, inliers = rigid.fit_rigid_robust(template[both], xyz)
+    if not np.isfinite(pose).all() or inliers.sum() < min_markers:
+        return None
+    return _settle(rig, cameras, template, pose, obs_left, obs_right, **settings)
+
+
+def _gather(observed: np.ndarray, assigned: np.ndarray) -> np.ndarray:
+    """(m, 2) assigned blob per marker, NaN where none."""
+    out = np.full((len(assigned), 2), np.nan)
+    hit = assigned >= 0
+    out[hit] = observed[assigned[hit]]
+    return out
+
+
+def _settle(rig, cameras, template, pose, obs_left, obs_right, *, tight_gate_px, reject_px, min_markers, max_rms_px,
+            steps, assigned=None):
+    """Tight association at ``pose`` (unless ``assigned``), refinement, outlier rejection.
+
+    Returns (pose, assigned_left, assigned_right, rms_px), or None with too few markers.
+    """
+    if assigned is None:
+        predicted_left, predicted_right = _pose_projections(cameras, template, pose)
+        assigned = _associate(predicted_left, obs_left, tight_gate_px), \
+            _associate(predicted_right, obs_right, tight_gate_px)
+    a_left, a_right = (a.copy() for a in assigned)
+    for _ in range(2):
+        both = (a_left >= 0) & (a_right >= 0)
+        if both.sum() < min_markers:
+            return None
+        seen_left, seen_right = _gather(obs_left, a_left), _gather(obs_right, a_right)
+        if steps:
+            pose = _refine_pose(cameras, template, pose, seen_left, seen_right, steps)
+        else:
+            xyz = stereo.triangulate(rig, seen_left[both], seen_right[both], undistorted=True)
+            pose = rigid.fit_rigid(template[both], xyz)
+        if not np.isfinite(pose).all():
+            return None
+        predicted_left, predicted_right = _pose_projections(cameras, template, pose)
+        residual_left = np.linalg.norm(predicted_left - seen_left, axis=1)
+        residual_right = np.linalg.norm(predicted_right - seen_right, axis=1)
+        outlier_left, outlier_right = residual_left > reject_px, residual_right > reject_px
+        if not (outlier_left.any() or outlier_right.any()):
+            break
+        a_left[outlier_left], a_right[outlier_right] = -1, -1
+    residuals = np.concatenate([residual_left[a_left >= 0], residual_right[a_right >= 0]])
+    both = (a_left >= 0) & (a_right >= 0)
+    frame_rms = float(np.sqrt(np.mean(residuals ** 2))) if len(residuals) else np.inf
+    if both.sum() < min_markers or frame_rms > max_rms_px:
+        return None
+    return pose, a_left, a_right, frame_rms
+
+
+# ----------------------------------------------------------------- points3d
+
+def locate_markers(
+    rig: StereoRig,
+    detections: Mapping[str, Any],
+    marker_count: int,
+    *,
+    template: np.ndarray | None = None,
+    reference_px: tuple[np.ndarray, np.ndarray] | None = None,
+    max_epipolar_px: float = 2.0,
+    min_disparity_px: float | None = None,
+    max_disparity_px: float | None = None,
+    working_distance_mm: float | None = None,
+    refine_triangulation: bool = False,
+    template_frames: int = 40,
+    gate_px: float = 25.0,
+    tight_gate_px: float = 3.0,
+    reject_px: float = 1.5,
+    min_markers: int = 3,
+    max_rms_px: float = 1.5,
+    gauss_newton_steps: int = 3,
+    tolerance_mm: float = 0.5,
+) -> dict[str, np.ndarray]:
+    """Everything points3d.h5 holds: the fitted background and the tool points.
+
+    Parameters
+    ----------
+    rig : StereoRig
+    detections : mapping
+        As read from detections.h5.
+    marker_count : int
+        Background markers (session.yaml ``background.marker_count``).
+    template : (m, 3) ndarray, optional
+        A known layout; else built by :func:`build_template`
+        (from ``reference_px`` when given).
+    Other parameters are those of :func:`stereo.match_epipolar`,
+    :func:`build_template` and :func:`fit_background`.
+
+    Returns
+    -------
+    dict
+        The datasets of :func:`fit_background`, ``background_template``
+        (m, 3), and ``tool_xyz`` (k, 3) mm, ``tool_frame`` (k,),
+        ``tool_px_left``, ``tool_px_right`` (k, 2) distorted px,
+        ``tool_reprojection_px`` (k,), ``tool_index_left``,
+        ``tool_index_right`` (k,) rows of detections.h5's tool arrays.
+    """
+    if template is None:
+        template, _ = build_template(rig, detections, marker_count, reference_px=reference_px,
+                                     max_frames=template_frames, max_epipolar_px=max_epipolar_px,
+                                     tolerance_mm=tolerance_mm)
+    points = fit_background(rig, detections, template, gate_px=gate_px, tight_gate_px=tight_gate_px,
+                            reject_px=reject_px, min_markers=min_markers, max_rms_px=max_rms_px,
+                            gauss_newton_steps=gauss_newton_steps, max_epipolar_px=max_epipolar_px,
+                            tolerance_mm=tolerance_mm)
+    points["background_template"] = np.asarray(template, dtype=float)
+    tool_left, tool_right = blobs(detections, "left", "tool"), blobs(detections, "right", "tool")
+    pairs = stereo.match_epipolar(rig, tool_left["xy"], tool_right["xy"], left_frame=tool_left["frame"],
+                                  right_frame=tool_right["frame"], max_epipolar_px=max_epipolar_px,
+                                  min_disparity_px=min_disparity_px, max_disparity_px=max_disparity_px,
+                                  working_distance_mm=working_distance_mm)
+    px_left, px_right = tool_left["xy"][pairs[:, 0]], tool_right["xy"][pairs[:, 1]]
+    xyz = stereo.triangulate(rig, px_left, px_right, refine=refine_triangulation)
+    points.update({
+        "tool_xyz": xyz.reshape(-1, 3),
+        "tool_frame": tool_left["frame"][pairs[:, 0]],
+        "tool_px_left": px_left.reshape(-1, 2),
+        "tool_px_right": px_right.reshape(-1, 2),
+        "tool_reprojection_px": stereo.reprojection_error(rig, xyz, px_left, px_right),
+        "tool_index_left": tool_left["index"][pairs[:, 0]],
+        "tool_index_right": tool_right["index"][pairs[:, 1]],
+    })
+    return points
+
+
+def write_points3d(path: str | os.PathLike, points: Mapping[str, np.ndarray], *, session: str,
+                   params: Mapping[str, Any]) -> Path:
+    """Write :func:`locate_markers`' output as points3d.h5 (atomically)."""
+    ok = np.asarray(points["background_fit_ok"], bool)
+    return io.write_h5(path, dict(points), session=session, params=params,
+                attrs={"n_frames": len(ok), "background_fitted_fraction": float(ok.mean()) if len(ok) else 0.0,
+                       "marker_count": int(np.shape(points["background"])[1])})
