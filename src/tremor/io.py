@@ -317,3 +317,30 @@ def calibration_folders(session_dir: str | os.PathLike) -> tuple[Path, Path]:
         f"{base}: no calibration folders (expected Calibration/Left_Imgs and Calibration/Right_Imgs, "
         "or the older Left_Ims and Right_Ims)"
     )
+
+
+def log_to(path: str | os.PathLike) -> None:
+    """Send this process's log (and any error) to ``path`` and to stderr.
+
+    Used by the workflow's scripts. An :class:`InputError` is reported as its
+    message alone, since it already says what is wrong with the user's data;
+    any other error keeps its traceback for the developers.
+    """
+    import logging
+    import sys
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    logging.basicConfig(
+        level=logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        handlers=[logging.FileHandler(path), logging.StreamHandler(sys.stderr)],
+        force=True,
+    )
+
+    def report(kind, error, trace):
+        if issubclass(kind, InputError):
+            logging.getLogger("tremor").error("%s", error)
+        else:
+            logging.getLogger("tremor").error("unexpected error", exc_info=(kind, error, trace))
+
+    sys.excepthook = report

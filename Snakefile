@@ -1,0 +1,25 @@
+# Tremor analysis of stereo-microscope sessions.
+#
+#   snakemake -j2                       the demo study (simulated), end to end
+#   snakemake -j2 --config experiments_dir=/data/study results_dir=/data/out
+#
+# Each stage is one rule file; session discovery and input functions live in
+# workflow/rules/common.smk. The algorithms live in the tremor package.
+
+from snakemake.utils import min_version
+
+min_version("9.0")
+
+
+configfile: "config/config.yaml"
+
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/simulate.smk"
+include: "workflow/rules/calibration.smk"
+
+
+rule all:
+    input:
+        study_targets(),
+    default_target: True

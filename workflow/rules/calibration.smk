@@ -1,0 +1,17 @@
+# Stage 1: stereo calibration from the checkerboard pairs.
+
+
+rule calibration:
+    input:
+        session_yaml=session_file("session.yaml"),
+        calibration=calibration_dir,
+    output:
+        result("calibration.h5"),
+    params:
+        session_defaults=config["session_defaults"],
+        calibration=config["calibration"],
+    log:
+        log("calibration"),
+    threads: 1
+    script:
+        "../scripts/calibration.py"

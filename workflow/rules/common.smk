@@ -1,0 +1,104 @@
+# Session discovery, configuration checks and input functions.
+
+import os
+from pathlib import Path
+
+from snakemake.utils import validate
+
+from tremor import io as tremor_io
+from tremor import validate as session_check
+
+
+validate(config, workflow.source_path("../schemas/config.schema.yaml"))
+
+EXPERIMENTS = Path(config["experiments_dir"])
+RESULTS = Path(config["results_dir"])
+REPOSITORY_EXPERIMENTS = Path(workflow.basedir) / "experiments"
+
+
+def demo_enabled():
+    if config["demo"] == "auto":
+        return EXPERIMENTS.resolve() == REPOSITORY_EXPERIMENTS.resolve()
+    return bool(config["demo"])
+
+
+DEMO_DIR = EXPERIMENTS / "demo"
+DEMO_SESSIONS = {entry["session"]: entry for entry in config["demo_sessions"]} if demo_enabled() else {}
+
+
+def discover_sessions(root):
+    """Every folder below root with a session.yaml, keyed by folder name."""
+    found = {}
+    for folder, subfolders, files in os.walk(root):
+        if "session.yaml" in files:
+            subfolders.clear()
+            name = Path(folder).name
+            if name in found:
+                raise WorkflowError(
+                    f"two session folders are both named {name!r}: {found[name]} and {folder}; "
+                    "session folder names must be unique within experiments_dir"
+                )
+            found[name] = Path(folder)
+    return found
+
+
+SESSIONS = {name: DEMO_DIR / name for name in DEMO_SESSIONS}
+for name, folder in discover_sessions(EXPERIMENTS).items():
+    if name in SESSIONS and folder != SESSIONS[name]:
+        raise WorkflowError(f"session folder {folder} has the name of a demo session; rename it or set demo: false")
+    SESSIONS[name] = folder
+
+if not SESSIONS:
+    raise WorkflowError(
+        f"no session folder found under {EXPERIMENTS} (a session folder holds a session.yaml); "
+        "set experiments_dir, or demo: true for the simulated demo study"
+    )
+
+# session.yaml is checked before any job runs; simulated sessions do not
+# exist yet at this point and are checked by the first job that reads them.
+_problems = []
+for name, folder in SESSIONS.items():
+    if name not in DEMO_SESSIONS:
+        try:
+            session_check.load_session(folder, config["session_defaults"])
+        except tremor_io.InputError as error:
+            _problems.append(str(error))
+if _problems:
+    raise WorkflowError("\n".join(_problems))
+
+
+wildcard_constraints:
+    session="[^/]+",
+
+
+def session_dir(wildcards):
+    return SESSIONS[wildcards.session]
+
+
+def session_file(relative):
+    """Input function: a file inside the session's folder."""
+    return lambda wildcards: SESSIONS[wildcards.session] / relative
+
+
+def calibration_dir(wildcards):
+    if wildcards.session in DEMO_SESSIONS:
+        return SESSIONS[wildcards.session] / "Calibration"
+    left, _ = tremor_io.calibration_folders(SESSIONS[wildcards.session])
+    return left.parent
+
+
+def result(name):
+    """Path pattern of a per-session result file."""
+    return str(RESULTS / "{session}" / name)
+
+
+def log(name):
+    return str(RESULTS / "logs" / "{session}" / f"{name}.log")
+
+
+def per_session(name):
+    return [str(RESULTS / session / name) for session in SESSIONS]
+
+
+def study_targets():
+    return per_session("calibration.h5")

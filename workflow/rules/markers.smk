@@ -1,0 +1,69 @@
+# Stages 2-3: colour models of the annotated markers, then blobs in every frame.
+
+
+rule colour_models:
+    input:
+        color_markers=session_file("Color_Markers"),
+    output:
+        result("markers.h5"),
+    params:
+        colour=config["colour"],
+    log:
+        log("colour_models"),
+    threads: 1
+    script:
+        "../scripts/colour_models.py"
+
+
+rule colour_figure:
+    input:
+        markers=result("markers.h5"),
+        color_markers=session_file("Color_Markers"),
+    output:
+        report(
+            result("figures/colour_models.png"),
+            caption="../report/colour_models.rst",
+            category="Sessions",
+            subcategory="{session}",
+        ),
+    params:
+        detection=config["detection"],
+    log:
+        log("colour_figure"),
+    threads: 1
+    script:
+        "../scripts/colour_figure.py"
+
+
+rule detections:
+    input:
+        markers=result("markers.h5"),
+        left_video=session_file("left_video.avi"),
+        right_video=session_file("right_video.avi"),
+    output:
+        result("detections.h5"),
+    params:
+        detection=config["detection"],
+    log:
+        log("detections"),
+    threads: 1
+    script:
+        "../scripts/detections.py"
+
+
+rule points3d:
+    input:
+        detections=result("detections.h5"),
+        calibration=result("calibration.h5"),
+        session_yaml=session_file("session.yaml"),
+    output:
+        result("points3d.h5"),
+    params:
+        session_defaults=config["session_defaults"],
+        stereo=config["stereo"],
+        background=config["background"],
+    log:
+        log("points3d"),
+    threads: 1
+    script:
+        "../scripts/points3d.py"

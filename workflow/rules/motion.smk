@@ -1,0 +1,34 @@
+# Stages 4-6: microscope motion compensation and the instrument's trajectory.
+
+
+rule transforms:
+    input:
+        points3d=result("points3d.h5"),
+        calibration=result("calibration.h5"),
+    output:
+        result("transforms.h5"),
+    params:
+        bundle=config["bundle"],
+    log:
+        log("transforms"),
+    threads: 1
+    script:
+        "../scripts/transforms.py"
+
+
+rule trajectory:
+    input:
+        points3d=result("points3d.h5"),
+        transforms=result("transforms.h5"),
+        session_yaml=session_file("session.yaml"),
+        left_video=session_file("left_video.avi"),
+    output:
+        result("trajectory.h5"),
+    params:
+        session_defaults=config["session_defaults"],
+        trajectory=config["trajectory"],
+    log:
+        log("trajectory"),
+    threads: 1
+    script:
+        "../scripts/trajectory.py"

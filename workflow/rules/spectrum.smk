@@ -1,0 +1,34 @@
+# Stage 6: the tremor spectrum and the per-session summary.
+
+
+rule spectrum:
+    input:
+        result("trajectory.h5"),
+    output:
+        result("spectrum.h5"),
+    params:
+        spectrum=config["spectrum"],
+    log:
+        log("spectrum"),
+    threads: 1
+    script:
+        "../scripts/spectrum.py"
+
+
+rule summary:
+    input:
+        session_yaml=session_file("session.yaml"),
+        calibration=result("calibration.h5"),
+        transforms=result("transforms.h5"),
+        trajectory=result("trajectory.h5"),
+        spectrum=result("spectrum.h5"),
+    output:
+        result("summary.json"),
+    params:
+        session_defaults=config["session_defaults"],
+        truth=truth_file,
+    log:
+        log("summary"),
+    threads: 1
+    script:
+        "../scripts/summary.py"

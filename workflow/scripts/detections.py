@@ -1,0 +1,6 @@
+from tremor import colour, detection, io
+
+io.log_to(snakemake.log[0])
+models = colour.read_markers(snakemake.input.markers)
+found = detection.detect_video(snakemake.input.left_video, snakemake.input.right_video, models, **snakemake.params.detection)
+detection.write_detections(snakemake.output[0], found, session=snakemake.wildcards.session, params=snakemake.params.detection)
