@@ -1,0 +1,581 @@
+"""Microscope motion compensation from the stationary background markers.
+
+The background markers sit on one rigid object, so each frame's apparent
+marker motion is the microscope's. ``T_to_first[i]`` takes frame i's
+left-camera coordinates into frame 0's (see docs/architecture.md).
+
+Two stages:
+
+1. :func:`initial_transforms` - per frame, a robust Kabsch fit of the frame's
+   triangulated markers onto frame 0's.
+2. :func:`bundle_adjust` - the markers' shared 3D structure in frame 0's
+   coordinates is estimated once (a joint bundle adjustment over frame 0 and
+   a bounded, evenly spread set of frames), then sliding windows refine every
+   frame's transform by minimising the robust reprojection error, in pixels,
+   of the observed markers in both cameras with that structure held fixed.
+   Frame 0 is the identity by definition, so every window is anchored to
+   frame 0's coordinates through the shared structure, and each frame keeps
+   the result of the window where it is most central: the result does not
+   depend on where the windows start, and the cost grows linearly with the
+   number of frames.
+"""
+from __future__ import annotations
+
+import os
+import warnings
+from typing import Any, Mapping
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import coo_matrix
+from scipy.spatial.transform import Rotation, Slerp
+
+from tremor import io
+from tremor.calibration import StereoRig
+from tremor.rigid import apply, fit_rigid_robust
+
+
+def _session_prefix(session: str) -> str:
+    return f"session {session}: " if session else ""
+
+
+def _nanmedian(points: np.ndarray) -> np.ndarray:
+    """Median over axis 0, NaN (without numpy's warning) where a marker is never seen."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmedian(points, axis=0)
+
+
+def apply_per_frame(transforms: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply each frame's (4, 4) transform to that frame's points.
+
+    Parameters
+    ----------
+    transforms : (n, 4, 4) ndarray
+    points : (n, m, 3) or (n, 3) ndarray
+
+    Returns
+    -------
+    ndarray, same shape as ``points``
+    """
+    points = np.asarray(points, dtype=float)
+    rotated = np.einsum("nij,n...j->n...i", transforms[:, :3, :3], points)
+    return rotated + transforms[:, :3, 3].reshape((len(transforms),) + (1,) * (points.ndim - 2) + (3,))
+
+
+def interpolate_transforms(transforms: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Fill the transforms of flagged frames from their neighbours.
+
+    Rotations are interpolated by Slerp and translations linearly between the
+    nearest good frames; before the first and after the last good frame the
+    nearest good transform is held.
+
+    Parameters
+    ----------
+    transforms : (n, 4, 4) ndarray
+        Transforms; the values of frames with ``ok`` False are ignored.
+    ok : (n,) bool ndarray
+        Frames whose transform is trusted (at least one).
+
+    Returns
+    -------
+    (n, 4, 4) ndarray
+    """
+    transforms = np.array(transforms, dtype=float)
+    ok = np.asarray(ok, dtype=bool)
+    good = np.flatnonzero(ok)
+    if good.size == 0:
+        raise ValueError("no trusted transform to interpolate from")
+    frames = np.arange(len(transforms))
+    clipped = np.clip(frames, good[0], good[-1])
+    if good.size == 1:
+        rotations = np.repeat(transforms[good[0]][None, :3, :3], len(frames), axis=0)
+    else:
+        rotations = Slerp(good, Rotation.from_matrix(transforms[good, :3, :3]))(clipped).as_matrix()
+    out = np.tile(np.eye(4), (len(frames), 1, 1))
+    out[:, :3, :3] = rotations
+    for axis in range(3):
+        out[:, axis, 3] = np.interp(clipped, good, transforms[good, axis, 3])
+    out[ok] = transforms[ok]
+    return out
+
+
+def initial_transforms(
+    background: np.ndarray,
+    *,
+    inlier_mm: float = 0.3,
+    min_markers: int = 3,
+    session: str = "",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame rigid transforms of the background markers onto frame 0's.
+
+    Each frame is fitted directly to the reference (never composed with
+    another frame's transform), with outlier markers rejected. Markers
+    missing in frame 0 are added to the reference from a first pass (their
+    median position over the fitted frames), so that frames sharing few
+    markers with frame 0 still fit.
+
+    Parameters
+    ----------
+    background : (n_frames, m, 3) ndarray
+        Background markers per frame, mm, left-camera coordinates; NaN where
+        not recovered.
+    inlier_mm : float
+        Residual below which a marker is always an inlier, mm.
+    min_markers : int
+        Inlier markers a frame needs for its own fit.
+    session : str
+        Session id, for messages.
+
+    Returns
+    -------
+    T_to_first : (n_frames, 4, 4) ndarray
+        ``T_to_first[0]`` is the identity; frames that could not be fitted are
+        interpolated from their neighbours.
+    ok : (n_frames,) bool ndarray
+        True where the frame had its own fit.
+
+    Raises
+    ------
+    io.InputError
+        When the array has the wrong shape, frame 0 has fewer than
+        ``min_markers`` markers, or no other frame can be fitted.
+    """
+    background = np.asarray(background, dtype=float)
+    prefix = _session_prefix(session)
+    if background.ndim != 3 or background.shape[2] != 3 or len(background) == 0:
+        raise io.InputError(f"{prefix}background must have shape (n_frames, m, 3), got {background.shape}")
+    n_frames = len(background)
+    reference = background[0].copy()
+    if np.isfinite(reference).all(1).sum() < min_markers:
+        raise io.InputError(
+            f"{prefix}frame 0 has {np.isfinite(reference).all(1).sum()} background markers; at least "
+            f"{min_markers} are needed because frame 0 defines the session's coordinates"
+        )
+    transforms = np.full((n_frames, 4, 4), np.nan)
+    ok = np.zeros(n_frames, dtype=bool)
+    for _ in range(2):
+        for i in range(n_frames):
+            transform, inliers = fit_rigid_robust(background[i], reference, inlier_mm=inlier_mm)
+            transforms[i] = transform
+            ok[i] = np.isfinite(transform).all() and inliers.sum() >= min_markers
+        missing = ~np.isfinite(reference).all(1)
+        if not missing.any() or not ok.any():
+            break
+        stabilised = _nanmedian(apply_per_frame(transforms[ok], background[ok]))
+        refill = missing & np.isfinite(stabilised).all(1)
+        if not refill.any():
+            break
+        reference[refill] = stabilised[refill]
+    transforms[0] = np.eye(4)
+    ok[0] = True
+    if n_frames > 1 and ok[1:].sum() == 0:
+        raise io.InputError(
+            f"{prefix}the background fit failed in every frame: no frame shares {min_markers} consistent "
+            "background markers with frame 0 (check the background detection and template fit)"
+        )
+    return interpolate_transforms(transforms, ok), ok
+
+
+def _poses_to_camera(params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(k, 6) [rotvec, t] world-to-camera poses -> rotations (k,3,3), translations (k,3)."""
+    params = params.reshape(-1, 6)
+    return Rotation.from_rotvec(params[:, :3]).as_matrix(), params[:, 3:]
+
+
+def _camera_params(T_to_first: np.ndarray) -> np.ndarray:
+    """(k, 4, 4) camera-to-world transforms -> (k, 6) world-to-camera [rotvec, t]."""
+    rotation_t = np.transpose(T_to_first[:, :3, :3], (0, 2, 1))
+    translation = -np.einsum("kij,kj->ki", rotation_t, T_to_first[:, :3, 3])
+    return np.hstack([Rotation.from_matrix(rotation_t).as_rotvec(), translation])
+
+
+def _to_first(params: np.ndarray) -> np.ndarray:
+    """(k, 6) world-to-camera poses -> (k, 4, 4) ``T_to_first``."""
+    rotation, translation = _poses_to_camera(params)
+    out = np.tile(np.eye(4), (len(rotation), 1, 1))
+    out[:, :3, :3] = np.transpose(rotation, (0, 2, 1))
+    out[:, :3, 3] = -np.einsum("kji,kj->ki", rotation, translation)
+    return out
+
+
+class _Observations:
+    """Observed background pixels, flattened: one row per (frame, marker, side)."""
+
+    def __init__(self, px_left, px_right, observed_left, observed_right, usable_markers):
+        rows = []
+        for side, px, observed in (("left", px_left, observed_left), ("right", px_right, observed_right)):
+            valid = observed & np.isfinite(px).all(2) & usable_markers[None, :]
+            frame, marker = np.nonzero(valid)
+            rows.append((side, frame, marker, px[frame, marker]))
+        self.sides = rows
+
+    def select(self, frames: np.ndarray) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+        """Observations of ``frames`` with frame indices renumbered 0..len(frames)-1."""
+        lookup = np.full(max(int(frames.max()) + 1, 1), -1)
+        lookup[frames] = np.arange(len(frames))
+        out = []
+        for side, frame, marker, px in self.sides:
+            keep = frame <= frames.max()
+            keep[keep] = lookup[frame[keep]] >= 0
+            out.append((side, lookup[frame[keep]], marker[keep], px[keep]))
+        return out
+
+
+def _reprojection(rig: StereoRig, frame_params: np.ndarray, structure: np.ndarray, observations) -> np.ndarray:
+    """Pixel residuals (observed - projected), flattened over the observations."""
+    rotation, translation = _poses_to_camera(frame_params)
+    residuals = []
+    for side, frame, marker, px in observations:
+        if len(frame) == 0:
+            continue
+        camera_points = np.einsum("kij,kj->ki", rotation[frame], structure[marker]) + translation[frame]
+        residuals.append((rig.project(camera_points, side) - px).ravel())
+    return np.concatenate(residuals) if residuals else np.zeros(0)
+
+
+def _drop_outliers(observations, residuals: np.ndarray, outlier_px: float):
+    """Observations whose reprojection error is at most ``outlier_px`` (residuals as from :func:`_reprojection`)."""
+    error = np.linalg.norm(residuals.reshape(-1, 2), axis=1)
+    kept, start = [], 0
+    for side, frame, marker, px in observations:
+        keep = error[start:start + len(frame)] <= outlier_px
+        start += len(frame)
+        kept.append((side, frame[keep], marker[keep], px[keep]))
+    return kept
+
+
+def _sparsity(observations, n_frames_free: int, frame_free_index: np.ndarray, n_structure: int) -> coo_matrix:
+    """Jacobian sparsity: each residual depends on its frame's 6 pose and its marker's 3 structure columns."""
+    frame = np.concatenate([f for _, f, _, _ in observations])
+    marker = np.concatenate([m for _, _, m, _ in observations])
+    rows = np.arange(2 * len(frame)).reshape(-1, 2)
+    free = frame_free_index[frame]
+    row_parts, col_parts = [], []
+    has_pose = free >= 0
+    pose_cols = 6 * free[has_pose, None] + np.arange(6)
+    row_parts.append(np.repeat(rows[has_pose], 6, axis=1).ravel())
+    col_parts.append(np.tile(pose_cols, 2).ravel())
+    if n_structure:
+        structure_cols = 6 * n_frames_free + 3 * marker[:, None] + np.arange(3)
+        row_parts.append(np.repeat(rows, 3, axis=1).ravel())
+        col_parts.append(np.tile(structure_cols, 2).ravel())
+    r, c = np.concatenate(row_parts), np.concatenate(col_parts)
+    return coo_matrix((np.ones(len(r), dtype=int), (r, c)), shape=(2 * len(frame), 6 * n_frames_free + 3 * n_structure))
+
+
+def _estimate_structure(rig, observations, frames, initial_params, structure0, *, loss, f_scale_px, max_nfev,
+                        outlier_px):
+    """Joint bundle adjustment of the structure and the poses of ``frames`` (frame 0 held at identity).
+
+    Solved twice: the second time without the observations the first left
+    beyond ``outlier_px`` (wrong blobs), whose pull the robust loss only
+    bounds.
+    """
+    selected = observations.select(frames)
+    free = frames != 0
+    free_index = np.where(free, np.cumsum(free) - 1, -1)
+    n_free = int(free.sum())
+    fixed_params = initial_params.copy()
+
+    def residuals(x):
+        params = fixed_params.copy()
+        params[free] = x[: 6 * n_free].reshape(-1, 6)
+        return _reprojection(rig, params, x[6 * n_free:].reshape(-1, 3), selected)
+
+    x = np.concatenate([initial_params[free].ravel(), structure0.ravel()])
+    for _ in range(2):
+        solution = least_squares(
+            residuals, x, jac_sparsity=_sparsity(selected, n_free, free_index, len(structure0)), loss=loss,
+            f_scale=f_scale_px, x_scale="jac", method="trf", tr_solver="lsmr", max_nfev=max_nfev,
+        )
+        x = solution.x
+        selected = _drop_outliers(selected, solution.fun, outlier_px)
+    return x[6 * n_free:].reshape(-1, 3)
+
+
+def _solve_window(rig, selected, params0, structure, *, loss, f_scale_px, max_nfev, fix_first, outlier_px):
+    """Refine the poses of one window's frames with the structure fixed (two passes, as the structure)."""
+    n = len(params0)
+    free = np.ones(n, dtype=bool)
+    if fix_first:
+        free[0] = False
+    free_index = np.where(free, np.cumsum(free) - 1, -1)
+    n_free = int(free.sum())
+    if n_free == 0 or sum(len(f) for _, f, _, _ in selected) == 0:
+        return params0
+
+    def residuals(x):
+        params = params0.copy()
+        params[free] = x.reshape(-1, 6)
+        return _reprojection(rig, params, structure, selected)
+
+    x = params0[free].ravel()
+    for _ in range(2):
+        solution = least_squares(
+            residuals, x, jac_sparsity=_sparsity(selected, n_free, free_index, 0),
+            loss=loss, f_scale=f_scale_px, x_scale="jac", method="trf", tr_solver="lsmr",
+            ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev,
+        )
+        x = solution.x
+        selected = _drop_outliers(selected, solution.fun, outlier_px)
+    params = params0.copy()
+    params[free] = x.reshape(-1, 6)
+    return params
+
+
+def _window_starts(n_frames: int, window: int, overlap: int, offset: int) -> range:
+    """Window starts every ``window - overlap`` frames, shifted by ``offset`` (the first may start before 0)."""
+    step = window - overlap
+    return range(-(offset % step), n_frames, step)
+
+
+def bundle_adjust(
+    rig: StereoRig,
+    background: np.ndarray,
+    px_left: np.ndarray,
+    px_right: np.ndarray,
+    observed_left: np.ndarray,
+    observed_right: np.ndarray,
+    T_initial: np.ndarray,
+    *,
+    window: int = 80,
+    overlap: int = 20,
+    window_offset: int = 0,
+    loss: str = "soft_l1",
+    f_scale_px: float = 1.0,
+    structure_frames: int = 150,
+    min_markers: int = 3,
+    outlier_px: float = 3.0,
+    max_nfev: int = 100,
+    session: str = "",
+) -> dict[str, np.ndarray]:
+    """Sliding-window bundle adjustment of the microscope motion.
+
+    Minimises the reprojection error, in pixels, of the observed background
+    markers in both cameras over each frame's rigid transform, with one
+    shared structure of the markers in frame 0's coordinates.
+
+    Parameters
+    ----------
+    rig : StereoRig
+        The calibrated cameras.
+    background : (n_frames, m, 3) ndarray
+        Triangulated background markers, mm, each frame's left-camera
+        coordinates (NaN where not recovered); used for the initial structure
+        and ``residual_mm``.
+    px_left, px_right : (n_frames, m, 2) ndarray
+        Distorted pixel positions of the markers.
+    observed_left, observed_right : (n_frames, m) bool ndarray
+        True where the pixel position is a measured blob (only these enter
+        the adjustment), False where a template fit predicted it.
+    T_initial : (n_frames, 4, 4) ndarray
+        Initial transforms (:func:`initial_transforms`).
+    window : int
+        Frames per window.
+    overlap : int
+        Frames shared by consecutive windows; each frame keeps the result of
+        the window where it is most central.
+    window_offset : int
+        Shifts the window boundaries by this many frames (the result does not
+        depend on it; exposed to check that).
+    loss : str
+        Robust loss of ``scipy.optimize.least_squares``.
+    f_scale_px : float
+        Residual scale of the robust loss, px.
+    structure_frames : int
+        Frames (besides frame 0) used to estimate the structure, evenly
+        spread over the session; bounds that step's cost.
+    min_markers : int
+        Inlier markers a frame needs for its own transform; frames with fewer
+        are interpolated from their neighbours and flagged.
+    outlier_px : float
+        Reprojection error above which an observation counts as an outlier
+        when judging a frame, px.
+    max_nfev : int
+        Function evaluations per least-squares solve, at most.
+    session : str
+        Session id, for messages.
+
+    Returns
+    -------
+    dict
+        ``T_to_first`` (n_frames, 4, 4); ``residual_mm`` (n_frames,) RMS
+        distance of the transformed triangulated markers to the structure,
+        mm; ``reprojection_rms_px`` (n_frames,) RMS reprojection error of the
+        frame's inlier observations, px; ``interpolated`` (n_frames,) bool;
+        ``n_markers`` (n_frames,) inlier markers per frame; ``structure``
+        (m, 3) markers in frame 0's coordinates, mm (NaN for markers never
+        observed).
+    """
+    prefix = _session_prefix(session)
+    background = np.asarray(background, dtype=float)
+    px_left, px_right = np.asarray(px_left, dtype=float), np.asarray(px_right, dtype=float)
+    observed_left, observed_right = np.asarray(observed_left, bool), np.asarray(observed_right, bool)
+    T_initial = np.asarray(T_initial, dtype=float)
+    n_frames, n_markers = background.shape[:2]
+    for name, array, shape in (
+        ("background_px_left", px_left, (n_frames, n_markers, 2)),
+        ("background_px_right", px_right, (n_frames, n_markers, 2)),
+        ("background_observed_left", observed_left, (n_frames, n_markers)),
+        ("background_observed_right", observed_right, (n_frames, n_markers)),
+        ("T_initial", T_initial, (n_frames, 4, 4)),
+    ):
+        if array.shape != shape:
+            raise io.InputError(f"{prefix}{name} must have shape {shape}, got {array.shape}")
+    if not 0 <= overlap < window:
+        raise ValueError(f"overlap must be in [0, window), got overlap={overlap}, window={window}")
+
+    finite_initial = np.isfinite(T_initial).all((1, 2))
+    T_initial = interpolate_transforms(np.where(finite_initial[:, None, None], T_initial, np.eye(4)),
+                                       finite_initial | (np.arange(n_frames) == 0))
+    structure0 = _nanmedian(apply_per_frame(T_initial, background))
+    usable = np.isfinite(structure0).all(1)
+    observations = _Observations(px_left, px_right, observed_left, observed_right, usable)
+    structure0 = np.where(usable[:, None], structure0, 0.0)
+    params0 = _camera_params(T_initial)
+
+    per_frame = np.zeros(n_frames, dtype=int)
+    for _, frame, marker, _ in observations.sides:
+        np.add.at(per_frame, frame, 1)
+    candidates = np.flatnonzero(per_frame >= 2 * min_markers)
+    candidates = candidates[candidates != 0]
+    take = np.unique(np.linspace(0, len(candidates) - 1, min(structure_frames, len(candidates))).round().astype(int))
+    structure_set = np.concatenate([[0], candidates[take]]) if len(candidates) else np.array([0])
+    structure = _estimate_structure(
+        rig, observations, structure_set, params0[structure_set], structure0,
+        loss=loss, f_scale_px=f_scale_px, max_nfev=max_nfev, outlier_px=outlier_px,
+    )
+
+    params = params0.copy()
+    best_centrality = np.full(n_frames, -np.inf)
+    for start in _window_starts(n_frames, window, overlap, window_offset):
+        frames = np.arange(max(start, 0), min(start + window, n_frames))
+        if len(frames) == 0:
+            continue
+        solved = _solve_window(
+            rig, observations.select(frames), params0[frames], structure,
+            loss=loss, f_scale_px=f_scale_px, max_nfev=max_nfev, fix_first=frames[0] == 0, outlier_px=outlier_px,
+        )
+        # Distance to the nearer edge of the (unclipped) window: larger is more central.
+        centrality = np.minimum(frames - start, start + window - 1 - frames)
+        better = centrality > best_centrality[frames]
+        params[frames[better]] = solved[better]
+        best_centrality[frames[better]] = centrality[better]
+    params[0] = 0.0
+
+    rms_px = np.full(n_frames, np.nan)
+    inlier_markers = np.zeros(n_frames, dtype=int)
+    inlier_sets = [set() for _ in range(n_frames)]
+    squared = np.zeros(n_frames)
+    counts = np.zeros(n_frames)
+    for side, frame, marker, px in observations.sides:
+        if len(frame) == 0:
+            continue
+        rotation, translation = _poses_to_camera(params[frame])
+        camera_points = np.einsum("kij,kj->ki", rotation, structure[marker]) + translation
+        error = np.linalg.norm(rig.project(camera_points, side) - px, axis=1)
+        inlier = error <= outlier_px
+        np.add.at(squared, frame[inlier], error[inlier] ** 2)
+        np.add.at(counts, frame[inlier], 1)
+        for f, m in zip(frame[inlier], marker[inlier]):
+            inlier_sets[f].add(int(m))
+    inlier_markers[:] = [len(s) for s in inlier_sets]
+    has = counts > 0
+    rms_px[has] = np.sqrt(squared[has] / counts[has])
+
+    ok = inlier_markers >= min_markers
+    ok[0] = True
+    if n_frames > 1 and not ok[1:].any():
+        raise io.InputError(
+            f"{prefix}the bundle adjustment found no frame with {min_markers} background markers observed "
+            "in the images (check background_observed_left/right and the detection)"
+        )
+    if (~ok).any():
+        warnings.warn(
+            f"{prefix}{int((~ok).sum())} frame(s) have fewer than {min_markers} background markers observed "
+            f"(first: {', '.join(map(str, np.flatnonzero(~ok)[:10]))}); their transforms are interpolated "
+            "from the neighbouring frames and flagged 'interpolated'",
+            stacklevel=2,
+        )
+    T_to_first = interpolate_transforms(_to_first(params), ok)
+    T_to_first[0] = np.eye(4)
+    structure[~usable] = np.nan
+    return {
+        "T_to_first": T_to_first,
+        "residual_mm": stabilisation_residual(T_to_first, background, structure),
+        "reprojection_rms_px": rms_px,
+        "interpolated": ~ok,
+        "n_markers": inlier_markers,
+        "structure": structure,
+    }
+
+
+def stabilisation_residual(T_to_first: np.ndarray, background: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """RMS distance per frame of the transformed background markers to ``reference``.
+
+    Parameters
+    ----------
+    T_to_first : (n_frames, 4, 4) ndarray
+    background : (n_frames, m, 3) ndarray
+        Markers in each frame's left-camera coordinates, mm (NaN ignored).
+    reference : (m, 3) ndarray
+        The markers in frame 0's coordinates, mm.
+
+    Returns
+    -------
+    (n_frames,) ndarray
+        mm; NaN for a frame without any marker.
+    """
+    distance_sq = np.sum((apply_per_frame(T_to_first, background) - reference[None]) ** 2, axis=2)
+    valid = np.isfinite(distance_sq)
+    counts = valid.sum(1)
+    total = np.where(valid, distance_sq, 0.0).sum(1)
+    return np.where(counts > 0, np.sqrt(total / np.maximum(counts, 1)), np.nan)
+
+
+def compensate(
+    rig: StereoRig,
+    background: np.ndarray,
+    px_left: np.ndarray,
+    px_right: np.ndarray,
+    observed_left: np.ndarray,
+    observed_right: np.ndarray,
+    *,
+    inlier_mm: float = 0.3,
+    session: str = "",
+    **bundle_params: Any,
+) -> dict[str, np.ndarray]:
+    """:func:`initial_transforms` followed by :func:`bundle_adjust`.
+
+    Returns the :func:`bundle_adjust` dict plus ``T_initial`` (n_frames, 4, 4)
+    and ``initial_ok`` (n_frames,) bool.
+    """
+    min_markers = bundle_params.get("min_markers", 3)
+    T_initial, initial_ok = initial_transforms(background, inlier_mm=inlier_mm, min_markers=min_markers, session=session)
+    result = bundle_adjust(
+        rig, background, px_left, px_right, observed_left, observed_right, T_initial,
+        session=session, **bundle_params,
+    )
+    result["T_initial"] = T_initial
+    result["initial_ok"] = initial_ok
+    return result
+
+
+def write_transforms(
+    path: str | os.PathLike,
+    result: Mapping[str, np.ndarray],
+    *,
+    session: str,
+    params: Mapping[str, Any],
+) -> os.PathLike:
+    """Write transforms.h5: ``T``, ``residual_mm`` and the per-frame flags."""
+    datasets = {
+        "T": np.asarray(result["T_to_first"], dtype=float),
+        "residual_mm": np.asarray(result["residual_mm"], dtype=float),
+        "interpolated": np.asarray(result["interpolated"], dtype=bool),
+    }
+    for key in ("reprojection_rms_px", "n_markers", "structure", "T_initial", "initial_ok"):
+        if key in result:
+            datasets[key] = np.asarray(result[key])
+    return io.write_h5(path, datasets, session=session, params=params)

@@ -1,0 +1,472 @@
+"""The instrument: a rigid model of its green markers, tracked in every frame.
+
+The model is learnt from the session itself: triangulated green points are
+linked frame to frame into short tracks, tracks whose mutual distances stay
+constant belong to one rigid body, and the body seen most is the instrument.
+Its marker set is then fitted every frame to whichever markers are visible,
+each marker keeping its identity (its row in the model). The association is
+gated by the position predicted from the previous pose (carried through the
+microscope motion), so a second instrument or stray blobs do not pull the
+fit. With two matched markers the position comes from the pair and the
+orientation from the previous frame, turned by the smallest rotation that
+aligns the pair: the roll about the pair's axis, which two points cannot
+give, is kept from the previous frame.
+
+``method="longest_track"`` reproduces the original prototype instead:
+nearest-neighbour linking of the triangulated points, longest track kept.
+"""
+from __future__ import annotations
+
+import itertools
+import os
+import warnings
+from typing import Any, Mapping
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.transform import Rotation
+
+from tremor import io
+from tremor.bundle import apply_per_frame, interpolate_transforms
+from tremor.rigid import apply, fit_rigid, fit_rigid_robust
+
+
+def _by_frame(tool_frame: np.ndarray, n_frames: int) -> list[np.ndarray]:
+    """Indices of the points of each frame."""
+    order = np.argsort(tool_frame, kind="stable")
+    bounds = np.searchsorted(tool_frame[order], np.arange(n_frames + 1))
+    return [order[bounds[i]:bounds[i + 1]] for i in range(n_frames)]
+
+
+def _check_points(tool_xyz, tool_frame, n_frames):
+    tool_xyz = np.asarray(tool_xyz, dtype=float).reshape(-1, 3)
+    tool_frame = np.asarray(tool_frame).astype(int).ravel()
+    if len(tool_frame) != len(tool_xyz):
+        raise io.InputError(f"tool_frame has {len(tool_frame)} entries but tool_xyz has {len(tool_xyz)} points")
+    if len(tool_frame) and (tool_frame.min() < 0 or tool_frame.max() >= n_frames):
+        raise io.InputError(f"tool_frame must lie in [0, {n_frames}), found {tool_frame.min()}..{tool_frame.max()}")
+    finite = np.isfinite(tool_xyz).all(1)
+    return tool_xyz[finite], tool_frame[finite]
+
+
+def link_tracks(tool_xyz: np.ndarray, tool_frame: np.ndarray, n_frames: int, *, link_mm: float = 1.0,
+                max_skip: int = 0) -> np.ndarray:
+    """Nearest-neighbour linking of points frame to frame (the original's tracks).
+
+    Parameters
+    ----------
+    tool_xyz : (k, 3) ndarray
+        Points, mm.
+    tool_frame : (k,) int ndarray
+        Frame of each point.
+    n_frames : int
+    link_mm : float
+        Largest distance between a point and its successor, mm.
+    max_skip : int
+        Frames a track may miss and still be continued (0: consecutive
+        frames only, as the original).
+
+    Returns
+    -------
+    (k,) int ndarray
+        Track id of each point.
+    """
+    track = np.full(len(tool_xyz), -1)
+    last_point, last_frame = [], []
+    for i, current in enumerate(_by_frame(tool_frame, n_frames)):
+        active = [t for t in range(len(last_frame)) if i - last_frame[t] <= max_skip + 1]
+        if active and len(current):
+            previous = np.array([last_point[t] for t in active])
+            distance = np.linalg.norm(previous[:, None] - tool_xyz[current][None], axis=2)
+            rows, cols = linear_sum_assignment(np.where(distance <= link_mm, distance, 1e6))
+            keep = distance[rows, cols] <= link_mm
+            track[current[cols[keep]]] = np.array(active)[rows[keep]]
+        for p in current:
+            if track[p] < 0:
+                track[p] = len(last_frame)
+                last_point.append(None)
+                last_frame.append(i)
+            last_point[track[p]] = tool_xyz[p]
+            last_frame[track[p]] = i
+    return track
+
+
+def _rigid_groups(tool_xyz, tool_frame, track, *, min_overlap, rigid_tol_mm, seeds=5):
+    """Groups of tracks moving as one rigid body; (n_tracks,) group label, -1 outside every group.
+
+    Grown greedily from each of the longest tracks: a track joins when its
+    distance to some member stays constant and to no member varies. Unlike
+    connected components, one spurious link cannot merge two instruments.
+    """
+    ids, lengths = np.unique(track, return_counts=True)
+    long_ids = ids[lengths >= min_overlap][np.argsort(-lengths[lengths >= min_overlap], kind="stable")]
+    frames = {t: tool_frame[track == t] for t in long_ids}
+    points = {t: tool_xyz[track == t] for t in long_ids}
+
+    def relation(a, b):
+        common, ia, ib = np.intersect1d(frames[a], frames[b], return_indices=True)
+        if len(common) < min_overlap:
+            return 0
+        return 1 if np.std(np.linalg.norm(points[a][ia] - points[b][ib], axis=1)) <= rigid_tol_mm else -1
+
+    n = int(track.max()) + 1 if len(track) else 0
+    labels = np.full(n, -1)
+    for group, seed in enumerate(long_ids[:seeds]):
+        if labels[seed] >= 0:
+            continue
+        members = [seed]
+        for candidate in long_ids:
+            if candidate in members or labels[candidate] >= 0:
+                continue
+            relations = [relation(candidate, m) for m in members]
+            if 1 in relations and -1 not in relations:
+                members.append(candidate)
+        labels[members] = group
+    return labels
+
+
+def learn_tool_model(
+    tool_xyz: np.ndarray,
+    tool_frame: np.ndarray,
+    n_frames: int,
+    *,
+    marker_count: int | None = None,
+    T_to_first: np.ndarray | None = None,
+    link_mm: float = 1.0,
+    max_skip: int = 5,
+    min_overlap: int = 30,
+    rigid_tol_mm: float = 0.15,
+    gate_mm: float = 1.0,
+) -> np.ndarray:
+    """Learn the instrument's rigid marker set from the session.
+
+    Parameters
+    ----------
+    tool_xyz : (k, 3) ndarray
+        Every triangulated green blob, mm, its frame's left-camera coordinates.
+    tool_frame : (k,) int ndarray
+        Frame of each point.
+    n_frames : int
+    marker_count : int, optional
+        Markers on the instrument (session.yaml ``tool.marker_count``); learnt
+        when not given.
+    T_to_first : (n_frames, 4, 4) ndarray, optional
+        Microscope motion; linking is done in frame 0's coordinates when given.
+    link_mm : float
+        Linking distance between consecutive frames, mm.
+    max_skip : int
+        Frames a marker may be missing and its track still continue.
+    min_overlap : int
+        Frames two tracks must share to be compared.
+    rigid_tol_mm : float
+        Largest standard deviation of the distance between two tracks of one
+        rigid body, mm.
+    gate_mm : float
+        Association gate of the refining :func:`track_tool` pass, mm.
+
+    Returns
+    -------
+    (n_markers, 3) ndarray
+        Marker positions in the model's own coordinates (centred on their
+        centroid), mm; (0, 3) with a warning when no rigid set of at least two
+        markers is seen.
+    """
+    tool_xyz, tool_frame = _check_points(tool_xyz, tool_frame, n_frames)
+    linked = apply_per_frame(T_to_first[tool_frame], tool_xyz) if T_to_first is not None else tool_xyz
+    track = link_tracks(linked, tool_frame, n_frames, link_mm=link_mm, max_skip=max_skip)
+    labels = _rigid_groups(tool_xyz, tool_frame, track, min_overlap=min_overlap, rigid_tol_mm=rigid_tol_mm)
+    point_group = labels[track] if len(track) else np.zeros(0, dtype=int)
+    best, best_score = None, 0
+    for group in np.unique(labels[labels >= 0]):
+        members = np.flatnonzero(labels == group)
+        if len(members) < 2:
+            continue
+        score = int((point_group == group).sum())
+        if score > best_score:
+            best, best_score = group, score
+    if best is None:
+        warnings.warn("no rigid set of two or more tool markers is seen together; the instrument cannot be modelled",
+                      stacklevel=2)
+        return np.zeros((0, 3))
+    in_group = point_group == best
+    per_frame = np.bincount(tool_frame[in_group], minlength=n_frames)
+    if marker_count is not None and (per_frame == marker_count).any():
+        seed_frame = int(np.flatnonzero(per_frame == marker_count)[0])
+    else:
+        seed_frame = int(np.argmax(per_frame))
+        if marker_count is not None:
+            warnings.warn(f"the instrument shows at most {per_frame.max()} of its {marker_count} markers together; "
+                          f"modelling {per_frame.max()}", stacklevel=2)
+    seed = tool_xyz[in_group & (tool_frame == seed_frame)]
+    seed = seed - seed.mean(0)
+    # Refine by averaging every frame's matched markers in the model's coordinates (generalised Procrustes).
+    fitted = track_tool(seed, tool_xyz, tool_frame, n_frames, T_to_first=T_to_first, gate_mm=gate_mm,
+                        max_gap=0, start_frame=seed_frame)
+    body = np.full((len(tool_xyz), 3), np.nan)
+    matched = fitted["marker_index"] >= 0
+    good_frames = fitted["n_markers_used"] >= 3
+    use = matched & good_frames[tool_frame]
+    inverse = np.linalg.inv(fitted["pose"][tool_frame[use]])
+    body[use] = apply_per_frame(inverse, tool_xyz[use])
+    model = np.array([np.median(body[use & (fitted["marker_index"] == j)], axis=0)
+                      if (use & (fitted["marker_index"] == j)).any() else seed[j] for j in range(len(seed))])
+    return model - model.mean(0)
+
+
+def _align_pair(previous_rotation, model_pair, observed_pair):
+    """Previous orientation turned by the smallest rotation taking the model pair's direction onto the observed one."""
+    predicted = previous_rotation @ (model_pair[1] - model_pair[0])
+    observed = observed_pair[1] - observed_pair[0]
+    turn, _ = Rotation.align_vectors(observed[None], predicted[None])
+    return turn.as_matrix() @ previous_rotation
+
+
+def _associate(predicted, points, gate_mm):
+    """Model rows and point rows matched one to one within ``gate_mm`` of the predicted markers."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+    distance = np.linalg.norm(predicted[:, None] - points[None], axis=2)
+    rows, cols = linear_sum_assignment(np.where(distance <= gate_mm, distance, 1e6))
+    keep = distance[rows, cols] <= gate_mm
+    return rows[keep], cols[keep]
+
+
+def _acquire(model, points, tol_mm, near=None):
+    """Pose from distance-consistent triples (no prediction needed); None when no triple fits."""
+    if len(points) < 3 or len(model) < 3:
+        return None
+    model_triples = np.array(list(itertools.combinations(range(len(model)), 3)))
+    point_triples = np.array(list(itertools.permutations(range(len(points)), 3)))
+
+    def sides(xyz, triples):
+        a, b, c = xyz[triples[:, 0]], xyz[triples[:, 1]], xyz[triples[:, 2]]
+        return np.stack([np.linalg.norm(a - b, axis=1), np.linalg.norm(b - c, axis=1), np.linalg.norm(a - c, axis=1)], 1)
+
+    mismatch = np.abs(sides(model, model_triples)[:, None] - sides(points, point_triples)[None]).max(2)
+    mi, pi = np.nonzero(mismatch <= tol_mm)
+    best, best_key = None, None
+    for m, p in zip(mi[:500], pi[:500]):
+        transform = fit_rigid(model[model_triples[m]], points[point_triples[p]])
+        rows, cols = _associate(apply(transform, model), points, 2 * tol_mm)
+        if len(rows) < 3:
+            continue
+        transform = fit_rigid(model[rows], points[cols])
+        distance = 0.0 if near is None else float(np.linalg.norm(apply(transform, model.mean(0)) - near))
+        key = (-len(rows), distance)
+        if best_key is None or key < best_key:
+            best, best_key = transform, key
+    return best
+
+
+def track_tool(
+    model: np.ndarray,
+    tool_xyz: np.ndarray,
+    tool_frame: np.ndarray,
+    n_frames: int,
+    *,
+    T_to_first: np.ndarray | None = None,
+    gate_mm: float = 1.0,
+    inlier_mm: float = 0.3,
+    max_gap: int = 3,
+    start_frame: int = 0,
+) -> dict[str, np.ndarray]:
+    """Fit the rigid model every frame to whichever of its markers are visible.
+
+    Parameters
+    ----------
+    model : (n_markers, 3) ndarray
+        From :func:`learn_tool_model`, mm.
+    tool_xyz : (k, 3) ndarray
+        Every triangulated green blob, mm, its frame's left-camera coordinates.
+    tool_frame : (k,) int ndarray
+    n_frames : int
+    T_to_first : (n_frames, 4, 4) ndarray, optional
+        Microscope motion: the prediction from the previous pose follows it,
+        and short gaps are filled in frame 0's coordinates.
+    gate_mm : float
+        A point is matched to a marker only within this distance of the
+        marker's predicted position, mm.
+    inlier_mm : float
+        Residual below which a matched marker is always kept by the rigid
+        fit, mm.
+    max_gap : int
+        Gaps of at most this many frames between tracked frames are filled by
+        interpolating the pose (and flagged); longer gaps stay NaN.
+    start_frame : int
+        Frame where tracking starts; earlier frames are tracked backwards.
+
+    Returns
+    -------
+    dict
+        ``centroid_raw`` (n_frames, 3) centroid of the whole marker set, mm,
+        each frame's left-camera coordinates (NaN where not tracked);
+        ``pose`` (n_frames, 4, 4) model to left camera (NaN where not
+        tracked); ``n_markers_used`` (n_frames,) matched markers;
+        ``filled`` (n_frames,) bool; ``marker_index`` (k,) model row matched
+        by each input point, -1 for unmatched (the finite points, in order).
+    """
+    model = np.asarray(model, dtype=float).reshape(-1, 3)
+    tool_xyz, tool_frame = _check_points(tool_xyz, tool_frame, n_frames)
+    motion = np.tile(np.eye(4), (n_frames, 1, 1)) if T_to_first is None else np.asarray(T_to_first, dtype=float)
+    pose = np.full((n_frames, 4, 4), np.nan)
+    used = np.zeros(n_frames, dtype=int)
+    marker_index = np.full(len(tool_xyz), -1)
+    by_frame = _by_frame(tool_frame, n_frames)
+    if len(model) >= 2:
+        order = list(range(start_frame, n_frames)) + list(range(start_frame - 1, -1, -1))
+        last = None
+        for i in order:
+            if i == start_frame - 1:
+                last = start_frame if used[start_frame] >= 2 else None
+            points_index = by_frame[i]
+            points = tool_xyz[points_index]
+            predicted_pose = None if last is None else np.linalg.inv(motion[i]) @ motion[last] @ pose[last]
+            transform, rows, cols = _fit_frame(model, points, predicted_pose, gate_mm=gate_mm, inlier_mm=inlier_mm)
+            if transform is None:
+                continue
+            pose[i] = transform
+            used[i] = len(rows)
+            marker_index[points_index[cols]] = rows
+            last = i
+    tracked = used >= 2
+    filled = np.zeros(n_frames, dtype=bool)
+    if tracked.any() and max_gap > 0:
+        world = np.where(tracked[:, None, None], motion @ np.where(tracked[:, None, None], pose, np.eye(4)), np.eye(4))
+        interpolated = interpolate_transforms(world, tracked)
+        frames = np.flatnonzero(tracked)
+        for a, b in zip(frames[:-1], frames[1:]):
+            if 1 < b - a <= max_gap + 1:
+                gap = np.arange(a + 1, b)
+                pose[gap] = np.linalg.inv(motion[gap]) @ interpolated[gap]
+                filled[gap] = True
+    centroid = model.mean(0) if len(model) else np.full(3, np.nan)
+    has_pose = np.isfinite(pose).all((1, 2))
+    centroid_raw = np.full((n_frames, 3), np.nan)
+    centroid_raw[has_pose] = apply_per_frame(pose[has_pose], np.tile(centroid, (has_pose.sum(), 1)))
+    return {"centroid_raw": centroid_raw, "pose": pose, "n_markers_used": used, "filled": filled,
+            "marker_index": marker_index}
+
+
+def _fit_frame(model, points, predicted_pose, *, gate_mm, inlier_mm):
+    """One frame's pose: gated association to the prediction, else acquisition from triples."""
+    transform, rows, cols = None, np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+    if predicted_pose is not None:
+        rows, cols = _associate(apply(predicted_pose, model), points, gate_mm)
+    if len(rows) < 3 and len(points) >= 3:
+        near = None if predicted_pose is None else apply(predicted_pose, model.mean(0))
+        acquired = _acquire(model, points, inlier_mm, near=near)
+        if acquired is not None and (near is None or np.linalg.norm(apply(acquired, model.mean(0)) - near) <= 5 * gate_mm):
+            rows, cols = _associate(apply(acquired, model), points, gate_mm)
+    for _ in range(2):
+        if len(rows) >= 3:
+            transform, inliers = fit_rigid_robust(model[rows], points[cols], inlier_mm=inlier_mm)
+            rows, cols = rows[inliers], cols[inliers]
+        elif len(rows) == 2 and predicted_pose is not None:
+            transform = np.eye(4)
+            transform[:3, :3] = _align_pair(predicted_pose[:3, :3], model[rows], points[cols])
+            transform[:3, 3] = points[cols].mean(0) - transform[:3, :3] @ model[rows].mean(0)
+        else:
+            return None, rows, cols
+        # Re-associate with the fitted pose: markers the prediction missed may now fall inside the gate.
+        rows, cols = _associate(apply(transform, model), points, gate_mm / 2)
+    if len(rows) < 2:
+        return None, rows, cols
+    return transform, rows, cols
+
+
+def longest_track(tool_xyz: np.ndarray, tool_frame: np.ndarray, n_frames: int, *, link_mm: float = 1.0) -> dict:
+    """The original prototype's trajectory: the longest nearest-neighbour track of single points.
+
+    Returns
+    -------
+    dict
+        As :func:`track_tool`: ``centroid_raw`` (n_frames, 3) the track's
+        point (NaN outside it), ``n_markers_used`` (1 on the track),
+        ``filled`` (all False), ``pose`` (NaN).
+    """
+    tool_xyz, tool_frame = _check_points(tool_xyz, tool_frame, n_frames)
+    centroid_raw = np.full((n_frames, 3), np.nan)
+    used = np.zeros(n_frames, dtype=int)
+    if len(tool_xyz):
+        track = link_tracks(tool_xyz, tool_frame, n_frames, link_mm=link_mm)
+        longest = np.argmax(np.bincount(track))
+        on = track == longest
+        centroid_raw[tool_frame[on]] = tool_xyz[on]
+        used[tool_frame[on]] = 1
+    return {"centroid_raw": centroid_raw, "pose": np.full((n_frames, 4, 4), np.nan), "n_markers_used": used,
+            "filled": np.zeros(n_frames, dtype=bool)}
+
+
+def trajectory(
+    track: Mapping[str, np.ndarray] | None,
+    T_to_first: np.ndarray,
+    fps: float,
+    *,
+    method: str = "rigid_model",
+    tool_xyz: np.ndarray | None = None,
+    tool_frame: np.ndarray | None = None,
+    link_mm: float = 1.0,
+) -> dict[str, Any]:
+    """The instrument's stabilised trajectory.
+
+    Parameters
+    ----------
+    track : dict or None
+        :func:`track_tool`'s result (``method="rigid_model"``); ignored for
+        ``"longest_track"``.
+    T_to_first : (n_frames, 4, 4) ndarray
+        Microscope motion.
+    fps : float
+        Frame rate, Hz.
+    method : {"rigid_model", "longest_track"}
+        ``"longest_track"`` reproduces the original prototype from
+        ``tool_xyz`` and ``tool_frame``.
+    tool_xyz, tool_frame : ndarray, optional
+        The triangulated tool points, for ``"longest_track"``.
+    link_mm : float
+        Linking distance of ``"longest_track"``, mm.
+
+    Returns
+    -------
+    dict
+        ``xyz`` (n_frames, 3) stabilised, frame 0's coordinates, mm;
+        ``xyz_raw`` (n_frames, 3) without compensation; ``tracked``
+        (n_frames,) bool, measured in that frame; ``filled`` (n_frames,) bool;
+        ``n_markers_used``; ``insufficient`` bool; ``method``; ``fps``.
+    """
+    T_to_first = np.asarray(T_to_first, dtype=float)
+    n_frames = len(T_to_first)
+    if method == "longest_track":
+        if tool_xyz is None or tool_frame is None:
+            raise ValueError("method 'longest_track' needs tool_xyz and tool_frame")
+        track = longest_track(tool_xyz, tool_frame, n_frames, link_mm=link_mm)
+        needed = 1
+    elif method == "rigid_model":
+        needed = 2
+    else:
+        raise ValueError(f"method must be 'rigid_model' or 'longest_track', not {method!r}")
+    xyz_raw = np.asarray(track["centroid_raw"], dtype=float)
+    xyz = apply_per_frame(T_to_first, xyz_raw)
+    tracked = (np.asarray(track["n_markers_used"]) >= needed) & ~np.asarray(track["filled"], dtype=bool)
+    insufficient = not tracked.any()
+    if insufficient:
+        warnings.warn(f"the instrument is never seen with {needed} matched marker(s): its trajectory is all NaN "
+                      "(flagged 'insufficient')", stacklevel=2)
+    return {"xyz": xyz, "xyz_raw": xyz_raw, "tracked": tracked, "filled": np.asarray(track["filled"], dtype=bool),
+            "n_markers_used": np.asarray(track["n_markers_used"]), "insufficient": insufficient,
+            "method": method, "fps": float(fps)}
+
+
+def write_trajectory(path: str | os.PathLike, traj: Mapping[str, Any], *, session: str,
+                     params: Mapping[str, Any], fps: float) -> os.PathLike:
+    """Write trajectory.h5: ``xyz``, ``xyz_raw``, the per-frame flags, attr ``fps``."""
+    datasets = {
+        "xyz": np.asarray(traj["xyz"], dtype=float),
+        "xyz_raw": np.asarray(traj["xyz_raw"], dtype=float),
+        "tracked": np.asarray(traj["tracked"], dtype=bool),
+        "filled": np.asarray(traj["filled"], dtype=bool),
+        "n_markers_used": np.asarray(traj["n_markers_used"], dtype=int),
+    }
+    attrs = {"fps": float(fps), "method": str(traj.get("method", "rigid_model")),
+             "insufficient": bool(traj.get("insufficient", False))}
+    return io.write_h5(path, datasets, session=session, params=params, attrs=attrs)
