@@ -151,26 +151,6 @@ def _cross(y: np.ndarray, a: np.ndarray) -> np.ndarray:
                      y[..., 0] * a[..., 1] - y[..., 1] * a[..., 0]], axis=-1)
 
 
-def _kabsch_batch(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(h, 4, 4) rigid transforms taking source (h, k, 3) onto target (h, k, 3).
-
-    Batched version of :func:`rigid.fit_rigid` (one SVD call for thousands of
-    RANSAC hypotheses).
-    """
-    src_mean = source.mean(1, keepdims=True)
-    dst_mean = target.mean(1, keepdims=True)
-    covariance = (target - dst_mean).transpose(0, 2, 1) @ (source - src_mean)
-    u, _, vt = np.linalg.svd(covariance)
-    reflection = np.sign(np.linalg.det(u @ vt))
-    u[:, :, 2] *= np.where(reflection == 0, 1.0, reflection)[:, None]
-    rotation = u @ vt
-    transform = np.zeros((len(source), 4, 4))
-    transform[:, :3, :3] = rotation
-    transform[:, :3, 3] = dst_mean[:, 0] - np.einsum("hij,hj->hi", rotation, src_mean[:, 0])
-    transform[:, 3, 3] = 1.0
-    return transform
-
-
 def correspond_rigid(
     template: np.ndarray,
     points: np.ndarray,
@@ -232,11 +212,12 @@ def correspond_rigid(
     if len(i_point) > max_hypotheses:
         keep = rng.choice(len(i_point), max_hypotheses, replace=False)
         i_point, i_template = i_point[keep], i_template[keep]
-    poses = _kabsch_batch(template[template_triplets[i_template]], points[point_triplets[i_point]])
+    poses = rigid.fit_rigid_batch(template[template_triplets[i_template]], points[point_triplets[i_point]])
     posed = np.einsum("hij,mj->hmi", poses[:, :3, :3], template) + poses[:, None, :3, 3]
     nearest = np.linalg.norm(posed[:, :, None, :] - points[None, None, :, :], axis=3).min(2)
     inlier = nearest <= tolerance_mm
-    score = inlier.sum(1) - np.where(inlier, nearest, 0).sum(1) / (tolerance_mm * m)
+    # MSAC score: a near-symmetric layout's mirrored pose brings as many markers within tolerance, less closely.
+    score = np.where(inlier, 1.0 - (nearest / tolerance_mm) ** 2, 0.0).sum(1)
     best = poses[np.argmax(score)]
     distance = np.linalg.norm(rigid.apply(best, template)[:, None] - points[None], axis=2)
     cost = np.where(distance <= tolerance_mm, distance, _FAR)
@@ -254,17 +235,30 @@ def correspond_rigid(
 
 # ----------------------------------------------------------------- template
 
-def _stereo_points(rig, left: _FrameBlobs, right: _FrameBlobs, frame: int, max_epipolar_px: float):
-    """Triangulated epipolar pairs of one frame's blobs, (k, 3) mm.
+def background_depth(rig: StereoRig, left: _FrameBlobs, right: _FrameBlobs, *, depth_gate_mm: float = 12.0,
+                     max_epipolar_px: float = 2.0, max_frames: int = 100) -> float:
+    """Depth of the background holder, mm: :func:`stereo.modal_depth` over frames spread through the video.
 
-    The disparity gate is tight (depths 0.85..1.2 x the working distance):
-    markers in a row along the epipolar lines otherwise pair with their
-    neighbours' blobs.
+    The markers all lie on one holder within a few mm of one depth, so the
+    mode of the candidate pairs' depths over many frames is the holder's.
     """
+    n_frames = len(left.start) - 1
+    frames = np.unique(np.linspace(0, n_frames - 1, min(max_frames, n_frames)).round().astype(int))
+    parts = [(left(f), right(f), f) for f in frames]
+    frame_left = np.concatenate([np.full(sl.stop - sl.start, f) for sl, _, f in parts])
+    frame_right = np.concatenate([np.full(sr.stop - sr.start, f) for _, sr, f in parts])
+    return stereo.modal_depth(rig, np.concatenate([left.und[sl] for sl, _, _ in parts]),
+                              np.concatenate([right.und[sr] for _, sr, _ in parts]), left_frame=frame_left,
+                              right_frame=frame_right, depth_gate_mm=depth_gate_mm, max_epipolar_px=max_epipolar_px,
+                              undistorted=True)
+
+
+def _stereo_points(rig, left: _FrameBlobs, right: _FrameBlobs, frame: int, max_epipolar_px: float, depth_mm: float,
+                   depth_gate_mm: float):
+    """Triangulated epipolar pairs of one frame's blobs within the holder's depth gate, (k, 3) mm."""
     sl, sr = left(frame), right(frame)
-    low, high = stereo.disparity_range(rig, depth_factors=(0.85, 1.2))
     pairs = stereo.match_epipolar(rig, left.und[sl], right.und[sr], max_epipolar_px=max_epipolar_px,
-                                  min_disparity_px=low, max_disparity_px=high, undistorted=True)
+                                  undistorted=True, depth_mm=depth_mm, depth_gate_mm=depth_gate_mm)
     return stereo.triangulate(rig, left.und[sl][pairs[:, 0]], right.und[sr][pairs[:, 1]], undistorted=True)
 
 
@@ -277,6 +271,9 @@ def build_template(
     max_frames: int = 40,
     max_epipolar_px: float = 2.0,
     tolerance_mm: float = 0.5,
+    depth_mm: float | None = None,
+    depth_gate_mm: float = 12.0,
+    reference_tries: int = 3,
     kind: str = "background",
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """The background markers' 3D layout, from the frames that show them all.
@@ -305,6 +302,15 @@ def build_template(
         Good frames averaged at most.
     max_epipolar_px, tolerance_mm : float
         Stereo matching gate (px) and rigid-consistency tolerance (mm).
+    depth_mm : float, optional
+        Depth of the holder (left-camera z, mm); default
+        :func:`background_depth`, the mode of the candidate pairs' depths.
+    depth_gate_mm : float
+        Stereo pairs farther than this from ``depth_mm`` are not considered,
+        mm (half the holder's plausible depth extent plus the microscope's
+        motion in depth).
+    reference_tries : int
+        Good frames tried in turn as the provisional layout.
 
     Returns
     -------
@@ -312,7 +318,8 @@ def build_template(
         mm, left-camera coordinates of the reference frame.
     info : dict
         ``reference_frame`` (-1 for ``reference_px``), ``frames_used`` (list),
-        ``rms_mm`` (scatter of the aligned frames about the template).
+        ``rms_mm`` (scatter of the aligned frames about the template),
+        ``depth_mm`` (the depth gate's centre).
 
     Raises
     ------
@@ -325,22 +332,24 @@ def build_template(
     right = _FrameBlobs(rig, detections, "right", kind, n_frames)
     # A frame can show all markers only if both cameras have enough blobs.
     possible = np.flatnonzero((np.diff(left.start) >= marker_count) & (np.diff(right.start) >= marker_count))
+    if depth_mm is None:
+        depth_mm = background_depth(rig, left, right, depth_gate_mm=depth_gate_mm, max_epipolar_px=max_epipolar_px)
     good, clouds = [], []
     best_count, best_frame = 0, -1
     for frame in possible:
-        points = _stereo_points(rig, left, right, frame, max_epipolar_px)
+        points = _stereo_points(rig, left, right, frame, max_epipolar_px, depth_mm, depth_gate_mm)
         if len(points) > best_count:
             best_count, best_frame = len(points), int(frame)
         if len(points) >= marker_count:
             good.append(int(frame))
             clouds.append(points)
     if reference_px is not None:
-        provisional = stereo.triangulate(rig, *reference_px)
-        reference_frame = -1
+        references = [(stereo.triangulate(rig, *reference_px), -1)]
     elif clouds:
-        # The least cluttered good frame among the first few is the cleanest reference.
-        first = int(np.argmin([len(c) for c in clouds[:10]]))
-        provisional, reference_frame = clouds[first], good[first]
+        # The least cluttered good frames among the first few are the cleanest references; the next is
+        # tried when a partly hidden marker makes one disagree with the other frames.
+        order = np.argsort([len(c) for c in clouds[:10]], kind="stable")[:reference_tries]
+        references = [(clouds[i], good[i]) for i in order]
     else:
         seen = f"at most {best_count} (frame {best_frame})" if best_frame >= 0 else "none"
         raise io.InputError(
@@ -350,18 +359,21 @@ def build_template(
         )
     chosen = np.unique(np.linspace(0, len(clouds) - 1, min(max_frames, len(clouds))).round().astype(int)) \
         if clouds else np.zeros(0, int)
-    k = len(provisional)
-    aligned = np.full((len(chosen), k, 3), np.nan)
-    for row, index in enumerate(chosen):
-        pose, assigned = correspond_rigid(provisional, clouds[index], tolerance_mm=tolerance_mm)
-        if np.isfinite(pose).all():
-            hit = assigned >= 0
-            aligned[row, hit] = rigid.apply(np.linalg.inv(pose), clouds[index][assigned[hit]])
-    hits = np.isfinite(aligned[:, :, 0]).sum(0)
-    if reference_px is not None and k == marker_count and len(chosen) == 0:
-        return provisional, {"reference_frame": -1, "frames_used": [], "rms_mm": float("nan")}
-    markers = np.sort(np.argsort(-hits, kind="stable")[:marker_count])
-    if k < marker_count or hits[markers].min() < max(1, 0.5 * len(chosen)):
+    if reference_px is not None and len(references[0][0]) == marker_count and len(chosen) == 0:
+        return references[0][0], {"reference_frame": -1, "frames_used": [], "rms_mm": float("nan"),
+                                  "depth_mm": float(depth_mm)}
+    for provisional, reference_frame in references:
+        aligned = np.full((len(chosen), len(provisional), 3), np.nan)
+        for row, index in enumerate(chosen):
+            pose, assigned = correspond_rigid(provisional, clouds[index], tolerance_mm=tolerance_mm)
+            if np.isfinite(pose).all():
+                hit = assigned >= 0
+                aligned[row, hit] = rigid.apply(np.linalg.inv(pose), clouds[index][assigned[hit]])
+        hits = np.isfinite(aligned[:, :, 0]).sum(0)
+        markers = np.sort(np.argsort(-hits, kind="stable")[:marker_count])
+        if len(provisional) >= marker_count and hits[markers].min() >= max(1, 0.5 * len(chosen)):
+            break
+    else:
         raise io.InputError(
             f"detections: the {len(chosen)} frames that show {marker_count} or more background blobs in both "
             f"cameras do not agree on one rigid layout of {marker_count} markers; check "
@@ -369,14 +381,17 @@ def build_template(
         )
     template = provisional[markers]
     frames = aligned[:, markers]
-    complete = np.isfinite(frames[:, :, 0]).all(1)
     for _ in range(2):
-        for row in np.flatnonzero(complete):
-            frames[row] = rigid.apply(rigid.fit_rigid(frames[row], template), frames[row])
-        template = frames[complete].mean(0) if complete.any() else template
-    rms = float(np.sqrt(np.mean(np.sum((frames[complete] - template) ** 2, axis=2)))) if complete.any() else np.nan
-    used = [good[i] for i in chosen[complete]]
-    return template, {"reference_frame": reference_frame, "frames_used": used, "rms_mm": rms}
+        for row in np.flatnonzero(np.isfinite(frames[:, :, 0]).sum(1) >= 3):
+            pose, _ = rigid.fit_rigid_robust(frames[row], template, inlier_mm=0.5 * tolerance_mm)
+            frames[row] = rigid.apply(pose, frames[row])
+        # The median: a partly hidden marker's blob centre, off by up to a marker radius, is an outlier.
+        template = np.nanmedian(frames, axis=0)
+    residual = np.linalg.norm(frames - template, axis=2)
+    rms = float(np.sqrt(np.nanmean(residual ** 2)))
+    used = [good[i] for i in chosen[np.isfinite(frames[:, :, 0]).sum(1) >= 3]]
+    return template, {"reference_frame": reference_frame, "frames_used": used, "rms_mm": rms,
+                      "depth_mm": float(depth_mm)}
 
 
 # ----------------------------------------------------------------- fitting
@@ -394,6 +409,8 @@ def fit_background(
     gauss_newton_steps: int = 3,
     max_epipolar_px: float = 2.0,
     tolerance_mm: float = 0.5,
+    depth_mm: float | None = None,
+    depth_gate_mm: float = 12.0,
     kind: str = "background",
 ) -> dict[str, np.ndarray]:
     """Fit the template in every frame; every marker gets an image position.
@@ -427,6 +444,9 @@ def fit_background(
     gauss_newton_steps : int
         Reprojection refinement steps at most (0: Kabsch on triangulated
         markers only); they stop once the update is negligible.
+    max_epipolar_px, tolerance_mm, depth_mm, depth_gate_mm
+        As :func:`build_template`, for the fresh starts; the depth gate is
+        centred on the last fitted frame's holder depth once there is one.
 
     Returns
     -------
@@ -453,6 +473,8 @@ def fit_background(
     settings = dict(tight_gate_px=tight_gate_px, reject_px=reject_px, min_markers=min_markers,
                     max_rms_px=max_rms_px, steps=gauss_newton_steps)
     previous = None
+    if depth_mm is None:
+        depth_mm = background_depth(rig, left, right, depth_gate_mm=depth_gate_mm, max_epipolar_px=max_epipolar_px)
     for frame in range(n_frames):
         sl, sr = left(frame), right(frame)
         obs_left, obs_right = left.und[sl], right.und[sr]
@@ -460,7 +482,7 @@ def fit_background(
         if previous is not None:
             result = _track(rig, cameras, template, previous, obs_left, obs_right, gate_px, **settings)
         if result is None:
-            points = _stereo_points(rig, left, right, frame, max_epipolar_px)
+            points = _stereo_points(rig, left, right, frame, max_epipolar_px, depth_mm, depth_gate_mm)
             start, _ = correspond_rigid(template, points, tolerance_mm=tolerance_mm)
             if np.isfinite(start).all():
                 result = _settle(rig, cameras, template, start, obs_left, obs_right, **settings)
@@ -469,6 +491,7 @@ def fit_background(
             continue
         previous, index_left[frame], index_right[frame], rms[frame] = result
         poses[frame] = previous
+        depth_mm = float(np.median(rigid.apply(previous, template)[:, 2]))
         index_left[frame][index_left[frame] >= 0] += sl.start
         index_right[frame][index_right[frame] >= 0] += sr.start
 
@@ -596,6 +619,7 @@ def locate_markers(
     max_rms_px: float = 1.5,
     gauss_newton_steps: int = 3,
     tolerance_mm: float = 0.5,
+    depth_gate_mm: float = 12.0,
 ) -> dict[str, np.ndarray]:
     """Everything points3d.h5 holds: the fitted background and the tool points.
 
@@ -621,14 +645,18 @@ def locate_markers(
         ``tool_reprojection_px`` (k,), ``tool_index_left``,
         ``tool_index_right`` (k,) rows of detections.h5's tool arrays.
     """
+    n_frames = frame_count(detections)
+    depth_mm = background_depth(rig, _FrameBlobs(rig, detections, "left", "background", n_frames),
+                                _FrameBlobs(rig, detections, "right", "background", n_frames),
+                                depth_gate_mm=depth_gate_mm, max_epipolar_px=max_epipolar_px)
     if template is None:
         template, _ = build_template(rig, detections, marker_count, reference_px=reference_px,
                                      max_frames=template_frames, max_epipolar_px=max_epipolar_px,
-                                     tolerance_mm=tolerance_mm)
+                                     tolerance_mm=tolerance_mm, depth_mm=depth_mm, depth_gate_mm=depth_gate_mm)
     points = fit_background(rig, detections, template, gate_px=gate_px, tight_gate_px=tight_gate_px,
                             reject_px=reject_px, min_markers=min_markers, max_rms_px=max_rms_px,
                             gauss_newton_steps=gauss_newton_steps, max_epipolar_px=max_epipolar_px,
-                            tolerance_mm=tolerance_mm)
+                            tolerance_mm=tolerance_mm, depth_mm=depth_mm, depth_gate_mm=depth_gate_mm)
     points["background_template"] = np.asarray(template, dtype=float)
     tool_left, tool_right = blobs(detections, "left", "tool"), blobs(detections, "right", "tool")
     pairs = stereo.match_epipolar(rig, tool_left["xy"], tool_right["xy"], left_frame=tool_left["frame"],

@@ -43,6 +43,38 @@ def fit_rigid(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None
     return transform
 
 
+def fit_rigid_batch(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Rigid transforms of many small point sets at once (unweighted Kabsch).
+
+    One batched SVD instead of a Python loop, for the thousands of RANSAC
+    hypotheses of a correspondence search.
+
+    Parameters
+    ----------
+    source, target : (h, k, 3) ndarray
+        ``h`` sets of ``k >= 3`` corresponding points, mm (no NaN).
+
+    Returns
+    -------
+    (h, 4, 4) ndarray
+        ``T[i]`` takes ``source[i]`` onto ``target[i]``, as :func:`fit_rigid`.
+    """
+    source = np.asarray(source, dtype=float)
+    target = np.asarray(target, dtype=float)
+    src_mean = source.mean(1, keepdims=True)
+    dst_mean = target.mean(1, keepdims=True)
+    covariance = (target - dst_mean).transpose(0, 2, 1) @ (source - src_mean)
+    u, _, vt = np.linalg.svd(covariance)
+    reflection = np.sign(np.linalg.det(u @ vt))
+    u[:, :, 2] *= np.where(reflection == 0, 1.0, reflection)[:, None]
+    rotation = u @ vt
+    transform = np.zeros((len(source), 4, 4))
+    transform[:, :3, :3] = rotation
+    transform[:, :3, 3] = dst_mean[:, 0] - np.einsum("hij,hj->hi", rotation, src_mean[:, 0])
+    transform[:, 3, 3] = 1.0
+    return transform
+
+
 def apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a (4, 4) transform to (..., 3) points."""
     points = np.asarray(points, dtype=float)

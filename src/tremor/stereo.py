@@ -121,6 +121,8 @@ def match_epipolar(
     working_distance_mm: float | None = None,
     undistorted: bool = False,
     one_to_one: bool = True,
+    depth_mm: float | np.ndarray | None = None,
+    depth_gate_mm: float = 12.0,
 ) -> np.ndarray:
     """One-to-one left/right blob pairs that satisfy the epipolar constraint.
 
@@ -149,6 +151,15 @@ def match_epipolar(
     one_to_one : bool
         False: every gated candidate pair, for callers that resolve the
         ambiguity of markers lying on one epipolar line themselves.
+    depth_mm : float or (n_frames,) ndarray, optional
+        Depth (left-camera z, mm) of the object the blobs lie on, one value or
+        one per frame index (NaN: no depth gate in that frame). Candidates
+        triangulating more than ``depth_gate_mm`` from it are dropped before
+        the assignment: markers in a row along an epipolar line otherwise
+        pair with their neighbours' blobs, tens of mm off in depth. See
+        :func:`modal_depth`.
+    depth_gate_mm : float
+        Half-width of the depth gate, mm (covers the object's depth extent).
 
     Returns
     -------
@@ -179,6 +190,12 @@ def match_epipolar(
     disparity = left_und[li, 0] - right_und[rj, 0]
     keep = (cost <= max_epipolar_px) & (disparity >= min_disparity_px) & (disparity <= max_disparity_px)
     li, rj, cost = li[keep], rj[keep], cost[keep]
+    if depth_mm is not None:
+        depth = np.asarray(depth_mm, dtype=float)
+        centre = depth[left_frame[li]] if depth.ndim else np.full(len(li), float(depth))
+        z = triangulate(rig, left_und[li], right_und[rj], undistorted=True)[:, 2]
+        near = ~(np.abs(z - centre) > depth_gate_mm)
+        li, rj, cost = li[near], rj[near], cost[near]
     if not one_to_one:
         return np.column_stack([li, rj])
 
@@ -196,6 +213,60 @@ def match_epipolar(
         pairs.append(np.column_stack([rows[r[ok]], cols[c[ok]]]))
     pairs = np.concatenate(pairs).astype(int)
     return pairs[np.lexsort((pairs[:, 0], left_frame[pairs[:, 0]]))]
+
+
+def modal_depth(
+    rig: StereoRig,
+    left_xy: np.ndarray,
+    right_xy: np.ndarray,
+    *,
+    left_frame: np.ndarray | None = None,
+    right_frame: np.ndarray | None = None,
+    depth_gate_mm: float = 12.0,
+    bin_mm: float = 0.25,
+    max_epipolar_px: float = 2.0,
+    working_distance_mm: float | None = None,
+    undistorted: bool = False,
+) -> float:
+    """Most common depth of the epipolar candidate pairs: the depth of a marker holder.
+
+    Every candidate pair (:func:`match_epipolar` with ``one_to_one=False``)
+    is triangulated; the depth histogram, summed over a window of
+    ``+-depth_gate_mm``, peaks where the true pairs of markers on one object
+    lie, while a marker paired with a neighbour on its epipolar line lands
+    tens of mm away, at a depth that differs from neighbour to neighbour.
+    The result is the median depth of the candidates in the peak window.
+
+    Parameters
+    ----------
+    left_xy, right_xy, left_frame, right_frame, max_epipolar_px, working_distance_mm, undistorted
+        As :func:`match_epipolar`; pass many frames' blobs for a robust mode.
+    depth_gate_mm : float
+        Half-width of the window, mm (the object's depth extent).
+    bin_mm : float
+        Histogram bin, mm.
+
+    Returns
+    -------
+    float
+        mm (left-camera z); NaN when there is no candidate pair.
+    """
+    left_und, right_und = _undistort_pair(rig, left_xy, right_xy, undistorted)
+    pairs = match_epipolar(rig, left_und, right_und, left_frame=left_frame, right_frame=right_frame,
+                           max_epipolar_px=max_epipolar_px, working_distance_mm=working_distance_mm,
+                           undistorted=True, one_to_one=False)
+    z = triangulate(rig, left_und[pairs[:, 0]], right_und[pairs[:, 1]], undistorted=True)[:, 2]
+    z = z[np.isfinite(z)]
+    if len(z) == 0:
+        return float("nan")
+    edges = np.arange(z.min(), z.max() + 2 * bin_mm, bin_mm)
+    counts, _ = np.histogram(z, edges)
+    half = max(int(round(depth_gate_mm / bin_mm)), 0)
+    cumulative = np.concatenate([[0], np.cumsum(counts)])
+    index = np.arange(len(counts))
+    window = cumulative[np.minimum(index + half + 1, len(counts))] - cumulative[np.maximum(index - half, 0)]
+    peak = 0.5 * (edges[np.argmax(window)] + edges[np.argmax(window) + 1])
+    return float(np.median(z[np.abs(z - peak) <= depth_gate_mm]))
 
 
 def triangulate(
