@@ -157,6 +157,8 @@ def _decode_attr(value: Any) -> Any:
     return value
 
 
+_MAX_FAILED_GRABS = 25
+
 _NUMBER = re.compile(r"^(\d+)$")
 
 
@@ -270,14 +272,18 @@ def iter_video(
     try:
         if start:
             capture.set(cv2.CAP_PROP_POS_FRAMES, start)
+        failures_in_a_row = 0
         for index in range(start, stop):
-            if not capture.grab():
-                # The container promised more frames than it holds.
-                for missing in range(index, stop):
-                    yield missing, None
-                return
-            ok, frame = capture.retrieve()
-            yield index, frame if ok and frame is not None and frame.size else None
+            # A corrupt frame fails its grab and the next one reads again; only
+            # a long run of failures means the container promised more frames
+            # than it holds.
+            if failures_in_a_row >= _MAX_FAILED_GRABS:
+                yield index, None
+                continue
+            ok = capture.grab()
+            frame = capture.retrieve()[1] if ok else None
+            failures_in_a_row = 0 if frame is not None and frame.size else failures_in_a_row + 1
+            yield index, frame if failures_in_a_row == 0 else None
     finally:
         capture.release()
 

@@ -1,0 +1,334 @@
+"""Marker blobs in every frame: sub-pixel centre, area and score per blob.
+
+The detector is thresholded connected components of the posterior image, found
+coarsely on a downsampled frame and refined in small full-resolution windows.
+It was chosen over MSER by measurement (``benchmarks/bench_detection.py``,
+simulated 640x480, loaded 2-core machine): MSER alone on the full-resolution
+posterior costs 5-11 ms per frame, our whole detection of one kind (HSV,
+lookup, blobs, refinement) 1.7 ms; and on a posterior image (near 0 or 1)
+MSER's stable regions are the thresholded components anyway, so it buys no
+accuracy.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+
+from tremor import io
+from tremor.colour import ColourModel, fit_colour_model, hsv_index, load_annotations, lut_lookup
+
+log = logging.getLogger(__name__)
+
+BLOB_FIELDS = ("x", "y", "area", "score")
+CAMERAS = ("left", "right")
+
+
+def _empty_blobs() -> dict[str, np.ndarray]:
+    return {name: np.zeros(0) for name in BLOB_FIELDS}
+
+
+def _patch_moments(weights: np.ndarray, xx: np.ndarray, yy: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Zeroth, first and central second moments of each (n, P, P) patch."""
+    m0 = weights.sum(axis=(1, 2))
+    safe = np.where(m0 > 0, m0, 1)
+    mx = (weights * xx).sum(axis=(1, 2)) / safe
+    my = (weights * yy).sum(axis=(1, 2)) / safe
+    dx, dy = xx - mx[:, None, None], yy - my[:, None, None]
+    cxx = (weights * dx * dx).sum(axis=(1, 2)) / safe
+    cyy = (weights * dy * dy).sum(axis=(1, 2)) / safe
+    cxy = (weights * dx * dy).sum(axis=(1, 2)) / safe
+    return m0, mx, my, cxx, cyy, cxy
+
+
+def _largest_component(inside: np.ndarray) -> np.ndarray:
+    """Keep, in each (n, P, P) window, only its largest 8-connected component.
+
+    Colour fringes (JPEG chroma subsampling) leave specks next to a marker
+    that would bias its shape and centre. The windows are labelled in one call,
+    stacked with an empty row between them so that no component spans two.
+    """
+    n, size = inside.shape[:2]
+    stacked = np.zeros((n, size + 1, size), np.uint8)
+    stacked[:, :size] = inside
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(stacked.reshape(-1, size), connectivity=8)
+    if count < 2:
+        return np.zeros(inside.shape, bool)
+    window = stats[1:, cv2.CC_STAT_TOP] // (size + 1)
+    order = np.lexsort((-stats[1:, cv2.CC_STAT_AREA], window))
+    first = order[np.r_[True, window[order][1:] != window[order][:-1]]]
+    best = np.zeros(n, np.int64)
+    best[window[first]] = first + 1
+    labels = labels.reshape(n, size + 1, size)[:, :size]
+    return (labels == best[:, None, None]) & (best[:, None, None] > 0)
+
+
+def detect_blobs(
+    model: ColourModel,
+    bgr_or_prob: np.ndarray,
+    *,
+    threshold: float = 0.5,
+    coarse_threshold: float = 0.3,
+    downsample: int = 2,
+    window_pad_px: int = 4,
+    coarse: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """The marker blobs of one image.
+
+    Blobs are the connected components of ``posterior > threshold`` on a
+    downsampled image; each is then measured in a full-resolution window
+    around it: area and shape from the thresholded pixels, the centre as the
+    posterior-weighted centroid of those pixels and the ring just outside them
+    (the partly covered edge pixels, which carry the sub-pixel information).
+
+    Parameters
+    ----------
+    model : ColourModel
+    bgr_or_prob : (h, w, 3) uint8 or (h, w) float
+        A BGR image, or a probability image from :func:`colour.probability_image`
+        (then searched at full resolution).
+    threshold : float
+        Posterior above which a pixel belongs to a blob.
+    coarse_threshold : float
+        Posterior above which a downsampled pixel starts a candidate blob; lower
+        than ``threshold`` since downsampling mixes a small marker's colour
+        with its surround.
+    downsample : int
+        Factor of the coarse search (BGR input only); markers must stay a few
+        pixels wide at this scale.
+    window_pad_px : int
+        Margin of the full-resolution window around a coarse blob.
+    coarse : (h/d, w/d) float32, optional
+        The coarse probability image, where the caller has it already.
+
+    Returns
+    -------
+    dict of (n,) float arrays
+        ``x``, ``y`` (px, pixel centres at integers), ``area`` (px above
+        threshold), ``score`` (mean posterior inside the blob).
+    """
+    is_prob = bgr_or_prob.ndim == 2
+    scale = 1 if is_prob else downsample
+    if is_prob:
+        coarse = np.asarray(bgr_or_prob, np.float32)
+    elif coarse is None:
+        coarse = coarse_probability([model], bgr_or_prob, downsample)[0]
+    height, width = bgr_or_prob.shape[:2]
+    binary = (coarse > coarse_threshold).astype(np.uint8)
+    # Outer contours give the boxes far cheaper than connectedComponentsWithStats
+    # (0.05 against 1 ms on 320x240); the plain labelling tells the blobs apart.
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return _empty_blobs()
+    _, labels = cv2.connectedComponents(binary, connectivity=8)
+    boxes = np.array([cv2.boundingRect(contour) for contour in contours]).reshape(-1, 4)
+    starts = np.array([contour[0, 0] for contour in contours]).reshape(-1, 2)
+    left, top, w, h = boxes.T
+    # Loose limits: a coarse box is larger than its blob and blurred by the downsampling.
+    longest = 2 * np.sqrt(model.area_max * model.max_elongation / np.pi) + 2 * scale
+    keep = (w * h * scale**2 >= 0.5 * model.area_min) & (np.maximum(w, h) * scale <= longest)
+    if not keep.any():
+        return _empty_blobs()
+    left, top, w, h = left[keep], top[keep], w[keep], h[keep]
+    ids = labels[starts[keep, 1], starts[keep, 0]]
+    # One window size for all blobs of the image, so that all windows are
+    # measured in a handful of whole-array operations, not a Python loop.
+    size = int(max(w.max(), h.max()) * scale + 2 * window_pad_px)
+    x0 = ((left + w / 2) * scale - size / 2).astype(int)
+    y0 = ((top + h / 2) * scale - size / 2).astype(int)
+    span = np.arange(size)
+    xx = x0[:, None, None] + span[None, None, :]
+    yy = y0[:, None, None] + span[None, :, None]
+    valid = (xx >= 0) & (xx < width) & (yy >= 0) & (yy < height)
+    xc, yc = np.clip(xx, 0, width - 1), np.clip(yy, 0, height - 1)
+    if is_prob:
+        probability = coarse[yc, xc]
+    else:
+        window = cv2.cvtColor(bgr_or_prob[yc, xc].reshape(-1, size, 3), cv2.COLOR_BGR2HSV)
+        probability = lut_lookup(model, hsv_index(window), window[..., 2]).reshape(-1, size, size)
+    own = (labels[yc // scale, xc // scale] == ids[:, None, None]).astype(np.uint8).reshape(-1, size)
+    near = cv2.dilate(own, np.ones((2 * scale + 1, 2 * scale + 1), np.uint8)).reshape(-1, size, size) > 0
+    inside = _largest_component((probability > threshold) & near & valid)
+    ring = (cv2.dilate(inside.astype(np.uint8).reshape(-1, size), np.ones((3, 3), np.uint8)).reshape(-1, size, size) > 0) & valid
+    area, _, _, sxx, syy, sxy = _patch_moments(inside.astype(np.float32), xx, yy)
+    # +1/12: a pixel is a unit square, not a point; keeps 1-pixel-wide blobs finite.
+    sxx, syy = sxx + 1 / 12, syy + 1 / 12
+    root = np.sqrt(((sxx - syy) / 2) ** 2 + sxy**2)
+    high, low = (sxx + syy) / 2 + root, np.maximum((sxx + syy) / 2 - root, 1e-12)
+    elongation = np.sqrt(high / low)
+    fill = area / (4 * np.pi * np.sqrt(high * low))
+    weight, x, y, *_ = _patch_moments(np.where(ring, probability, 0), xx, yy)
+    score = (probability * inside).sum(axis=(1, 2)) / np.maximum(area, 1)
+    good = (
+        (area >= model.area_min) & (area <= model.area_max)
+        & (elongation <= model.max_elongation) & (fill >= model.min_fill) & (weight > 0)
+    )
+    return {"x": x[good], "y": y[good], "area": area[good].astype(float), "score": score[good].astype(float)}
+
+
+def coarse_probability(models: list[ColourModel], bgr: np.ndarray, downsample: int) -> list[np.ndarray]:
+    """Posterior images of a downsampled frame for several models, converting the frame once."""
+    small = cv2.resize(bgr, None, fx=1 / downsample, fy=1 / downsample, interpolation=cv2.INTER_AREA) if downsample > 1 else bgr
+    hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+    index = hsv_index(hsv)
+    return [lut_lookup(model, index, hsv[..., 2]) for model in models]
+
+
+def detect_frame(
+    models: Mapping[str, ColourModel], bgr: np.ndarray, *, downsample: int = 2, **params: Any
+) -> dict[str, dict[str, np.ndarray]]:
+    """The blobs of every marker kind in one BGR frame, sharing the colour conversion."""
+    kinds = list(models)
+    coarse = coarse_probability([models[k] for k in kinds], bgr, downsample)
+    return {
+        kind: detect_blobs(models[kind], bgr, downsample=downsample, coarse=prob, **params)
+        for kind, prob in zip(kinds, coarse)
+    }
+
+
+def detect_images(
+    color_markers_dir: str | Path, kind: str, image_paths: list[str | Path], **params: Any
+) -> list[tuple[Path, dict[str, np.ndarray]]]:
+    """Fit one kind's colour model from a ``Color_Markers`` folder and detect its blobs in images.
+
+    ``params`` starting with ``fit_`` go (without the prefix) to
+    :func:`colour.fit_colour_model`, the others to :func:`detect_blobs`.
+
+    Returns
+    -------
+    list of (path, blobs)
+        ``blobs`` as :func:`detect_blobs` returns them.
+    """
+    fit_params = {k[4:]: v for k, v in params.items() if k.startswith("fit_")}
+    detect_params = {k: v for k, v in params.items() if not k.startswith("fit_")}
+    images, masks, _ = load_annotations(color_markers_dir, kind)
+    model = fit_colour_model(images, masks, **fit_params)
+    results = []
+    for path in map(Path, image_paths):
+        image = io.read_image(path)
+        if image.shape[:2] != images[0].shape[:2]:
+            log.warning(
+                "%s is %dx%d, the annotated %s images %dx%d: blob area limits may not fit",
+                path, image.shape[1], image.shape[0], kind, images[0].shape[1], images[0].shape[0],
+            )
+        results.append((path, detect_blobs(model, image, **detect_params)))
+    return results
+
+
+def _check_frame_size(model_name: str, video: Path, frame: np.ndarray, expected: tuple[int, int] | None) -> None:
+    if expected is not None and frame.shape[:2] != expected:
+        raise io.InputError(
+            f"{video}: frames are {frame.shape[1]}x{frame.shape[0]} but the annotated {model_name} images "
+            f"are {expected[1]}x{expected[0]} (the contract asks for colour-marker images at the video's size)"
+        )
+
+
+def detect_video(
+    left_video: str | Path,
+    right_video: str | Path,
+    models: Mapping[str, ColourModel],
+    *,
+    start: int = 0,
+    stop: int | None = None,
+    image_size: tuple[int, int] | None = None,
+    progress_every: float = 0.1,
+    **params: Any,
+) -> dict[str, Any]:
+    """Detect every marker kind in every frame of both videos, one frame at a time.
+
+    Parameters
+    ----------
+    left_video, right_video : path-like
+    models : mapping
+        Marker kind ("background", "tool") to its ColourModel.
+    start, stop : int
+        Frame range ``[start, stop)`` (``stop=None``: to the end), to cut a long
+        video into chunks.
+    image_size : (width, height), optional
+        The annotated images' size; frames of another size are an error.
+    progress_every : float
+        Fraction of the frames between progress lines in the log.
+    params
+        Passed to :func:`detect_blobs`.
+
+    Returns
+    -------
+    dict
+        ``left/<kind>`` and ``right/<kind>`` (nested dicts) of flat arrays
+        ``frame`` (int64), ``x``, ``y``, ``area``, ``score``; ``n_frames`` (frames
+        in the range), ``start``, ``failed_frames_left``, ``failed_frames_right``
+        (int64 frame indices that failed to decode; they have no detections).
+
+    Raises
+    ------
+    InputError
+        Frames of another size than the annotated images, or no background
+        marker in any frame of a video (nothing downstream could work).
+
+    Notes
+    -----
+    When one video holds fewer frames than the other, the common part is
+    processed and a warning names both videos and their frame counts: the
+    videos are synchronised from their first frame, so a camera that stopped
+    early only shortens the session.
+    """
+    videos = {"left": Path(left_video), "right": Path(right_video)}
+    counts = {camera: io.video_info(path)["n_frames"] for camera, path in videos.items()}
+    n_total = min(counts.values())
+    if counts["left"] != counts["right"]:
+        log.warning(
+            "%s has %d frames but %s has %d: processing the first %d frames of both",
+            videos["left"], counts["left"], videos["right"], counts["right"], n_total,
+        )
+    stop = n_total if stop is None else min(stop, n_total)
+    start = min(max(start, 0), stop)
+    n_frames = stop - start
+    expected = None if image_size is None else (int(image_size[1]), int(image_size[0]))
+    found: dict[str, dict[str, list]] = {camera: {kind: [] for kind in models} for camera in CAMERAS}
+    failed: dict[str, list[int]] = {camera: [] for camera in CAMERAS}
+    streams = {camera: io.iter_video(path, start, stop) for camera, path in videos.items()}
+    step = max(1, int(np.ceil(progress_every * n_frames)))
+    began = time.perf_counter()
+    for done, ((index, left), (_, right)) in enumerate(zip(streams["left"], streams["right"]), start=1):
+        for camera, frame in (("left", left), ("right", right)):
+            if frame is None:
+                log.warning("%s: frame %d failed to decode; no detections for it", videos[camera], index)
+                failed[camera].append(index)
+                continue
+            _check_frame_size("colour-marker", videos[camera], frame, expected)
+            for kind, blobs in detect_frame(models, frame, **params).items():
+                found[camera][kind].append((index, blobs))
+        if done % step == 0 or done == n_frames:
+            elapsed = time.perf_counter() - began
+            log.info("detection: %d/%d frames (%.0f %%), %.1f frame pairs/s", done, n_frames, 100 * done / n_frames, done / elapsed)
+
+    result: dict[str, Any] = {}
+    for camera in CAMERAS:
+        result[camera] = {}
+        for kind in models:
+            frames = [np.full(len(blobs["x"]), index, np.int64) for index, blobs in found[camera][kind]]
+            group = {"frame": np.concatenate(frames) if frames else np.zeros(0, np.int64)}
+            for name in BLOB_FIELDS:
+                parts = [blobs[name] for _, blobs in found[camera][kind]]
+                group[name] = np.concatenate(parts) if parts else np.zeros(0)
+            result[camera][kind] = group
+            if n_frames and not len(group["frame"]):
+                message = f"{videos[camera]}: no {kind} marker found in any of frames {start}..{stop - 1}"
+                if kind == "background":
+                    raise io.InputError(message + " (check the Background colour annotations)")
+                log.warning(message)
+        result[f"failed_frames_{camera}"] = np.array(failed[camera], np.int64)
+    result["n_frames"] = n_frames
+    result["start"] = start
+    result["n_frames_video_left"] = counts["left"]
+    result["n_frames_video_right"] = counts["right"]
+    return result
+
+
+def write_detections(path: str | Path, detections: Mapping[str, Any], *, session: str, params: Mapping[str, Any]) -> Path:
+    """Write ``detections.h5`` from :func:`detect_video` output."""
+    return io.write_h5(path, detections, session=session, params=params)
