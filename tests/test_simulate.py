@@ -1,0 +1,350 @@
+"""Tests of the synthetic-session simulator against its own ground truth."""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from tremor import io, simulate
+from tremor.calibration import StereoRig
+
+SEED = 1
+N_FRAMES = 60
+KINDS = ("Background", "Tool")
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    session_dir, truth_path = simulate.simulate_session(out, "s01", condition="manual", subject="S01", seed=SEED,
+                                                        n_frames=N_FRAMES)
+    truth, attrs = io.read_h5(truth_path)
+    return session_dir, truth_path, truth, attrs
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    return simulate.Renderer(simulate.scene_for("manual", SEED, subject="S01", n_frames=N_FRAMES))
+
+
+def _centroid(weights: np.ndarray) -> np.ndarray:
+    yy, xx = np.mgrid[:weights.shape[0], :weights.shape[1]]
+    return np.array([(xx * weights).sum(), (yy * weights).sum()]) / weights.sum()
+
+
+# ----------------------------------------------------------------------------- the folder
+
+
+def test_folder_matches_contract(session):
+    session_dir, truth_path, truth, attrs = session
+    assert truth_path.parent == session_dir.parent and not any(session_dir.rglob("*.h5"))
+    meta = yaml.safe_load((session_dir / "session.yaml").read_text())
+    assert meta["condition"] == "manual" and meta["subject"] == "S01" and meta["fps"] == 30.0
+    assert meta["checkerboard"]["inner_corners"] == [9, 6] and 1.5 <= meta["checkerboard"]["square_mm"] <= 2.0
+    assert meta["background"]["marker_count"] == truth["background_markers"].shape[0] == 15
+    assert meta["tool"]["marker_count"] == truth["tool_markers_first"].shape[1]
+    left, right = io.calibration_folders(session_dir)
+    assert list(io.numbered_images(left)) == list(io.numbered_images(right))
+    assert len(io.numbered_images(left)) == 15
+    infos = [io.video_info(session_dir / f"{side}_video.avi") for side in ("left", "right")]
+    for info in infos:
+        assert (info["width"], info["height"]) == (640, 480) and info["fps"] == pytest.approx(30.0)
+    decoded = [sum(frame is not None for _, frame in io.iter_video(session_dir / f"{side}_video.avi"))
+               for side in ("left", "right")]
+    assert decoded == [N_FRAMES, N_FRAMES]
+    for kind in KINDS:
+        images = io.numbered_images(session_dir / "Color_Markers" / kind / "images")
+        masks = io.numbered_images(session_dir / "Color_Markers" / kind / "binary_masks")
+        assert 2 <= len(images) <= 4 and list(images) == list(masks)
+        for n, path in images.items():
+            image = io.read_image(path)
+            raw = cv2.imread(str(masks[n]), cv2.IMREAD_UNCHANGED)
+            assert raw.ndim == 2 and set(np.unique(raw)) <= {0, 255}
+            assert raw.shape == image.shape[:2] == (480, 640)
+            assert io.read_mask(masks[n]).sum() > 30
+
+
+def test_truth_datasets(session):
+    _, _, truth, attrs = session
+    n_bg, n_tool = truth["background_markers"].shape[0], truth["tool_markers_first"].shape[1]
+    shapes = {
+        "T_to_first": (N_FRAMES, 4, 4), "background_camera": (N_FRAMES, n_bg, 3),
+        "background_px_left": (N_FRAMES, n_bg, 2), "background_visible_right": (N_FRAMES, n_bg),
+        "tool_markers_camera": (N_FRAMES, n_tool, 3), "tool_px_right": (N_FRAMES, n_tool, 2),
+        "tool_visible_left": (N_FRAMES, n_tool), "tool_centroid": (N_FRAMES, 3), "tool_tremor": (N_FRAMES, 3),
+        "K_left": (3, 3), "R": (3, 3), "T": (3,),
+    }
+    for name, shape in shapes.items():
+        assert truth[name].shape == shape, name
+    for key in ("condition", "subject", "seed", "fps", "tremor_freq_hz", "tremor_amplitude_mm", "session", "params"):
+        assert key in attrs
+    assert tuple(attrs["image_size"]) == (640, 480)
+    np.testing.assert_array_equal(truth["T_to_first"][0], np.eye(4))
+    np.testing.assert_allclose(truth["tool_centroid"], truth["tool_markers_first"].mean(axis=1), atol=1e-12)
+    rig = StereoRig.from_h5(session[1])
+    back = np.einsum("nij,nkj->nki", truth["T_to_first"][:, :3, :3], truth["background_camera"]) \
+        + truth["T_to_first"][:, None, :3, 3]
+    np.testing.assert_allclose(back, np.broadcast_to(truth["background_markers"], back.shape), atol=1e-9)
+    np.testing.assert_allclose(rig.project(truth["tool_markers_camera"][7], "right"), truth["tool_px_right"][7], atol=1e-9)
+    # The microscope really moves: drift and bumps.
+    assert np.abs(truth["T_to_first"][-1, :3, 3]).max() > 0.05
+
+
+def test_rig_is_a_plausible_microscope(session):
+    rig = StereoRig.from_h5(session[1])
+    assert 2700 < rig.K_left[0, 0] < 3200
+    assert 0.002 < abs(rig.K_left[0, 0] / rig.K_right[0, 0] - 1) < 0.02
+    assert 20 <= np.linalg.norm(rig.T) <= 25
+    angle = math.degrees(np.linalg.norm(cv2.Rodrigues(rig.R)[0]))
+    assert 3 < angle < 10
+    corner = np.array([[0.0, 0.0], [639.0, 479.0]])
+    for side in ("left", "right"):
+        shift = np.linalg.norm(rig.undistort(corner, side) - corner, axis=1)
+        assert 0.3 < shift.max() < 3.0
+
+
+# ----------------------------------------------------------------------------- images agree with the truth
+
+
+def test_background_blob_centres_match_truth(session, renderer):
+    """Marker coverage rendered through the image pipeline vs cv2.projectPoints of the truth."""
+    _, truth_path, truth, _ = session
+    rig = StereoRig.from_h5(truth_path)
+    errors = []
+    for frame in (0, 17, 41, 59):
+        for side in ("left", "right"):
+            result = renderer.render(frame, side, coverage=True)
+            expected = truth[f"background_px_{side}"][frame]
+            np.testing.assert_allclose(result["background_visible"], truth[f"background_visible_{side}"][frame])
+            for k, coverage in enumerate(result["background_coverage"]):
+                if truth[f"background_visible_{side}"][frame, k] > 0.9999:
+                    errors.append(np.linalg.norm(_centroid(coverage) - expected[k]))
+    assert len(errors) > 80
+    assert max(errors) < 0.3, max(errors)
+    assert rig.image_size == (640, 480)
+
+
+def test_background_colour_blobs_match_truth(session):
+    """Blue blobs segmented in a noise-free image land on the projected truth centres."""
+    _, _, truth, _ = session
+    scene = simulate.scene_for("manual", SEED, subject="S01", n_frames=N_FRAMES, noise_sigma=0.0, blur_sigma_px=0.0,
+                               vignetting=0.0, flicker=0.0)
+    clean = simulate.Renderer(scene)
+    errors = []
+    for frame, side in ((5, "left"), (33, "right")):
+        image = clean.render(frame, side)["image"].astype(float) / 255
+        blue = (image[..., 0] - image[..., 2] > 0.3).astype(np.uint8)
+        n, labels, stats, centres = cv2.connectedComponentsWithStats(blue)
+        expected = truth[f"background_px_{side}"][frame]
+        visible = truth[f"background_visible_{side}"][frame]
+        for k in np.flatnonzero(visible > 0.9999):
+            distance = np.linalg.norm(centres[1:] - expected[k], axis=1)
+            errors.append(distance.min())
+    assert len(errors) >= 20
+    assert max(errors) < 0.3, max(errors)
+
+
+def _expected_dot_centroid(renderer, frame, side, k, samples=60):
+    """Area-weighted centroid of the front-facing part of tool dot k, by dense sampling and cv2.projectPoints."""
+    inst = renderer.instruments[0]
+    rotation, tip = inst.rotation[frame], inst.tip[frame]
+    Rcw, tcw = renderer.pose(frame, side)
+    centre = -Rcw.T @ tcw
+    along0, angle0 = inst.body[k, 0], inst.angles[k]
+    u, v = np.meshgrid(np.linspace(-1, 1, samples), np.linspace(-1, 1, samples))
+    inside = u ** 2 + v ** 2 <= 1
+    theta = angle0 + u[inside] * inst.dot_radius / inst.radius
+    along = along0 + v[inside] * inst.dot_radius
+    normals = np.column_stack([np.zeros_like(theta), np.cos(theta), np.sin(theta)]) @ rotation.T
+    points = np.column_stack([along, inst.radius * np.cos(theta), inst.radius * np.sin(theta)]) @ rotation.T + tip
+    ray = centre - points
+    cosine = (normals * ray).sum(1) / np.linalg.norm(ray, axis=1)
+    front = cosine > 0
+    weights = cosine[front] / (np.linalg.norm(ray[front], axis=1) ** 2)
+    camera = points[front] @ Rcw.T + tcw
+    K = renderer.cameras[side].K
+    dist = renderer.cameras[side].dist
+    pixels = cv2.projectPoints(camera, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+    return (pixels * weights[:, None]).sum(0) / weights.sum()
+
+
+def test_tool_blob_centres_match_truth(session, renderer):
+    """Tool dots: rendered coverage vs an independent dense-sampling model of the dot, and vs the projected
+    truth centre where the dot faces the camera (a dot wrapped round a thin shaft seen obliquely has its
+    blob centroid off its centre's projection, as on a real instrument)."""
+    _, _, truth, _ = session
+    model_errors = []
+    for frame in range(0, N_FRAMES, 6):
+        for side in ("left", "right"):
+            result = renderer.render(frame, side, coverage=True)
+            for k, coverage in enumerate(result["tool_coverage"][0]):
+                if truth[f"tool_visible_{side}"][frame, k] > 0.9999:
+                    model = _expected_dot_centroid(renderer, frame, side, k)
+                    model_errors.append(np.linalg.norm(_centroid(coverage) - model))
+                    model_errors.append(np.linalg.norm(truth[f"tool_blob_px_{side}"][frame, k] - model))
+    assert len(model_errors) >= 40
+    assert max(model_errors) < 0.3, max(model_errors)
+    facing_errors = []
+    for side in ("left", "right"):
+        facing = (truth[f"tool_facing_{side}"] > math.cos(math.radians(8))) & (truth[f"tool_visible_{side}"] > 0.9999)
+        for frame, k in np.argwhere(facing)[::7][:4]:
+            coverage = renderer.render(frame, side, coverage=True)["tool_coverage"][0][k]
+            facing_errors.append(np.linalg.norm(_centroid(coverage) - truth[f"tool_px_{side}"][frame, k]))
+    assert len(facing_errors) >= 2
+    assert max(facing_errors) < 0.3, max(facing_errors)
+
+
+# ----------------------------------------------------------------------------- motion and tremor
+
+
+def _detrend(series: np.ndarray) -> np.ndarray:
+    t = np.arange(len(series))
+    coefficients = np.polynomial.polynomial.polyfit(t, series, 3)
+    return series - np.polynomial.polynomial.polyval(t, coefficients).T
+
+
+def test_tremor_band_peak(session):
+    _, _, truth, attrs = session
+    fps, freq = attrs["fps"], attrs["tremor_freq_hz"]
+    for series in (truth["tool_tremor"], truth["tool_centroid"]):
+        detrended = _detrend(series)
+        spectrum = np.abs(np.fft.rfft(detrended * np.hanning(N_FRAMES)[:, None], axis=0)).sum(1)
+        freqs = np.fft.rfftfreq(N_FRAMES, 1 / fps)
+        band = (freqs >= 4) & (freqs <= 15)
+        peak = freqs[band][np.argmax(spectrum[band])]
+        assert abs(peak - freq) <= fps / N_FRAMES, (peak, freq)
+
+
+def test_manual_tremor_larger_than_robot():
+    for seed in range(5):
+        manual = simulate.scene_for("manual", seed)
+        robot = simulate.scene_for("robot", seed)
+        assert 0.05 <= manual.tremor_amplitude_mm <= 0.12 and 7 <= manual.tremor_freq_hz <= 11
+        assert 5 <= manual.tremor_amplitude_mm / robot.tremor_amplitude_mm <= 10
+    tremor = {c: simulate._instruments(simulate.scene_for(c, 3, n_frames=300))[0].tremor for c in ("manual", "robot")}
+    assert tremor["manual"].std() > 4 * tremor["robot"].std()
+
+
+def test_static_tool_and_known_moves():
+    scene = simulate.scene_for("manual", 2, n_frames=120, static_tool=True)
+    markers = simulate._instruments(scene)[0].markers()
+    np.testing.assert_allclose(markers, np.broadcast_to(markers[0], markers.shape), atol=1e-12)
+    T, _, _ = simulate.microscope_motion(scene)
+    assert np.abs(T[:, :3, 3]).max() > 0.05
+    moves = (6.3, 12.6, 18.9, 25.2)
+    scene = simulate.scene_for("manual", 2, n_frames=300, microscope_moves_mm=moves)
+    T, known, _ = simulate.microscope_motion(scene)
+    distance = np.linalg.norm(T[:, :3, 3], axis=1)
+    held = np.isfinite(known)
+    np.testing.assert_allclose(distance[held], known[held], atol=1e-9)
+    assert set(np.unique(known[held])) == {0.0, *moves}
+    renderer = simulate.Renderer(scene)
+    for frame in np.flatnonzero(held)[::10]:
+        for side in ("left", "right"):
+            Rcw, tcw = renderer.pose(frame, side)
+            px = renderer.rig.project(renderer.holder["markers"] @ Rcw.T + tcw, side)
+            assert (px > 10).all() and (px < [630, 470]).all(), (frame, side)
+
+
+# ----------------------------------------------------------------------------- visibility
+
+
+def test_occlusion_and_turning_away(session):
+    _, _, truth, _ = session
+    for kind in ("background", "tool"):
+        visible = np.concatenate([truth[f"{kind}_visible_{s}"].ravel() for s in ("left", "right")])
+        assert ((visible > 0.02) & (visible < 0.98)).any(), kind
+    px = truth["tool_px_left"]
+    in_image = (px[..., 0] > 0) & (px[..., 0] < 639) & (px[..., 1] > 0) & (px[..., 1] < 479)
+    assert (in_image & (truth["tool_visible_left"] == 0)).any()
+    # A dot whose whole patch (half-angle ~41 degrees) is past the silhouette is hidden.
+    turned = truth["tool_facing_left"] < -0.7
+    assert turned.any()
+    assert (truth["tool_visible_left"][turned] == 0).all()
+    # The instrument passes over background markers: some are hidden while inside the image.
+    bg_px = truth["background_px_left"]
+    bg_in = (bg_px[..., 0] > 10) & (bg_px[..., 0] < 629) & (bg_px[..., 1] > 10) & (bg_px[..., 1] < 469)
+    assert (bg_in & (truth["background_visible_left"] < 0.5)).any()
+
+
+def test_calibration_views(session):
+    _, _, truth, attrs = session
+    total = 9 * 6
+    left, right = truth["calibration_corners_in_view_left"], truth["calibration_corners_in_view_right"]
+    assert ((left > 0) & (left < total)).sum() + ((right > 0) & (right < total)).sum() >= 2
+    assert ((left == 0) ^ (right == 0)).any() or ((left == 0) & (right == 0)).any()
+    assert (np.minimum(left, right) == total).sum() >= 8
+    tilts = [math.degrees(math.acos(abs(T[2, 2]))) for T in truth["calibration_board_T"]]
+    assert max(tilts) > 30
+
+
+def test_render_calibration_views_alone(tmp_path):
+    scene = simulate.scene_for("manual", 4, image_size=(1200, 900), n_calibration_views=4, n_partial_views=1,
+                               n_one_camera_views=0)
+    info = simulate.render_calibration_views(tmp_path, scene)
+    image = io.read_image(tmp_path / "Left_Imgs" / "1.png", grey=True)
+    assert image.shape == (900, 1200)
+    found, corners = cv2.findChessboardCorners(image, (9, 6))
+    assert found
+    corners = cv2.cornerSubPix(image, corners, (7, 7), (-1, -1), (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-4))
+    pose = info["board_T"][0]
+    expected = info["rig"].project(info["object_points"] @ pose[:3, :3].T + pose[:3, 3], "left")
+    assert np.median(np.linalg.norm(corners.reshape(-1, 2) - expected, axis=1)) < 0.3
+
+
+# ----------------------------------------------------------------------------- determinism
+
+
+def test_deterministic(tmp_path):
+    runs = []
+    for name in ("a", "b"):
+        session_dir, truth_path = simulate.simulate_session(tmp_path / name, "s", seed=7, n_frames=12,
+                                                            n_calibration_views=4, n_partial_views=1)
+        runs.append((session_dir, io.read_h5(truth_path)[0]))
+    (dir_a, truth_a), (dir_b, truth_b) = runs
+    for key, value in truth_a.items():
+        np.testing.assert_array_equal(value, truth_b[key], err_msg=key)
+    pngs = sorted(p.relative_to(dir_a) for p in dir_a.rglob("*.png"))
+    assert pngs and pngs == sorted(p.relative_to(dir_b) for p in dir_b.rglob("*.png"))
+    for rel in pngs:
+        assert (dir_a / rel).read_bytes() == (dir_b / rel).read_bytes(), rel
+    for side in ("left", "right"):
+        assert (dir_a / f"{side}_video.avi").read_bytes() == (dir_b / f"{side}_video.avi").read_bytes()
+    other = simulate.Renderer(simulate.scene_for("manual", 8, n_frames=12))
+    same = simulate.Renderer(simulate.scene_for("manual", 7, n_frames=12))
+    assert not np.allclose(other.T_to_first, same.T_to_first)
+    assert not np.array_equal(other.render(3, "left")["image"], same.render(3, "left")["image"])
+    np.testing.assert_allclose(same.T_to_first, truth_a["T_to_first"])
+
+
+def test_bad_settings_raise_input_error(tmp_path):
+    with pytest.raises(io.InputError, match="tremor_freq"):
+        simulate.simulate_session(tmp_path, "s", tremor_freq=9.0)
+    with pytest.raises(io.InputError, match="condition"):
+        simulate.scene_for("laparoscopic", 0)
+    with pytest.raises(io.InputError, match="n_frames"):
+        simulate.simulate_session(tmp_path, "s", n_frames=0)
+    assert not (tmp_path / "s").exists()
+
+
+def test_second_instrument_and_lossless_codec(tmp_path):
+    session_dir, truth_path = simulate.simulate_session(tmp_path, "s2", seed=5, n_frames=30, n_calibration_views=3,
+                                                        n_partial_views=1, second_instrument=True, codec="FFV1")
+    truth, _ = io.read_h5(truth_path)
+    second = truth["second_tool_markers_first"]
+    assert second.shape == (30, 3, 3) and truth["second_tool_visible_left"].shape == (30, 3)
+    assert not np.allclose(second[0], second[-1])
+    assert (truth["second_tool_visible_left"] > 0.5).any()
+    # The two instruments move independently.
+    first_motion = truth["tool_centroid"] - truth["tool_centroid"][0]
+    second_motion = truth["second_tool_centroid"] - truth["second_tool_centroid"][0]
+    assert np.abs(first_motion - second_motion).max() > 0.1
+    frames = [frame for _, frame in io.iter_video(session_dir / "left_video.avi")]
+    assert len(frames) == 30 and all(frame is not None for frame in frames)
+    # FFV1 is lossless: the decoded frame is the rendered frame, bit for bit.
+    renderer = simulate.Renderer(simulate.scene_for("manual", 5, n_frames=30, n_calibration_views=3,
+                                                    n_partial_views=1, second_instrument=True, codec="FFV1"))
+    np.testing.assert_array_equal(frames[0], renderer.render(0, "left", rng=renderer.noise_rng())["image"])
