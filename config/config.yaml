@@ -21,3 +21,46 @@ demo_sessions:
 
 # Study-wide defaults for session.yaml keys; a session's own file wins.
 session_defaults: {}
+
+# Stage parameters. Each rule receives only its own section.
+calibration: {}
+
+colour:
+  background_n_components: null   # mixture components of the blue model; null: chosen by BIC
+  tool_n_components: null         # the same for the green model
+  max_components: 6               # most components BIC may choose
+
+detection:
+  threshold: 0.5                  # marker posterior of a blob pixel
+  coarse_threshold: 0.3           # posterior that starts a candidate in the coarse search
+  downsample: 2                   # coarse search on an image this many times smaller
+  progress_every: 0.1             # fraction of the video between progress lines in the log
+
+stereo:
+  max_epipolar_px: 2.0            # largest distance of a right blob to the left blob's epipolar line
+  depth_gate_mm: 12.0             # background pairs kept within this of the holder's depth
+  refine_triangulation: false     # nonlinear refinement of triangulated points (measured: no gain)
+
+background:
+  template_frames: 40             # frames averaged into the background template
+  gate_px: 25.0                   # search radius around each predicted marker, px
+  min_markers: 3                  # fewer markers seen in both cameras: frame not fitted
+  max_rms_px: 1.5                 # a fit with a larger reprojection RMS is rejected
+
+bundle:
+  window: 80                      # frames per bundle-adjustment window
+  overlap: 20                     # frames shared by neighbouring windows
+  loss: soft_l1                   # robust loss of scipy.optimize.least_squares
+  f_scale_px: 1.0                 # scale of the robust loss, px
+  outlier_px: 3.0                 # observations further than this from the fit are dropped
+  inlier_mm: 0.3                  # initial transforms: markers within this are inliers
+
+trajectory:
+  method: rigid_model             # rigid_model (whole instrument) or longest_track (the original's)
+  gate_mm: 1.0                    # a tool blob must lie within this of its predicted marker
+  max_gap: 3                      # gaps up to this many frames are filled (and flagged)
+
+spectrum:
+  band_hz: [4.0, 12.0]            # tremor band; 4-12 Hz is physiological tremor, clear of 15 Hz Nyquist at 30 fps
+  voluntary_cutoff_hz: 2.0        # motion below this is intentional and removed
+  max_gap_s: 0.1                  # gaps up to this long are interpolated; longer ones split segments

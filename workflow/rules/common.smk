@@ -101,4 +101,14 @@ def per_session(name):
 
 
 def study_targets():
-    return per_session("calibration.h5")
+    return [
+        str(RESULTS / "study" / "tremor_summary.tsv"),
+        *per_session("figures/colour_models.png"),
+    ]
+
+
+def truth_file(wildcards):
+    """The simulator's truth beside a session folder, when there is one."""
+    folder = SESSIONS[wildcards.session]
+    truth = folder.parent / f"{folder.name}.truth.h5"
+    return [str(truth)] if wildcards.session in DEMO_SESSIONS or truth.exists() else []

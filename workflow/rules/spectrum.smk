@@ -22,11 +22,11 @@ rule summary:
         transforms=result("transforms.h5"),
         trajectory=result("trajectory.h5"),
         spectrum=result("spectrum.h5"),
+        truth=truth_file,
     output:
         result("summary.json"),
     params:
         session_defaults=config["session_defaults"],
-        truth=truth_file,
     log:
         log("summary"),
     threads: 1

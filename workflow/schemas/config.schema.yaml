@@ -2,7 +2,8 @@ $schema: "https://json-schema.org/draft/2020-12/schema"
 description: Study configuration (config/config.yaml and --config overrides)
 type: object
 additionalProperties: false
-required: [experiments_dir, results_dir, demo, demo_sessions, demo_frames, session_defaults]
+required: [experiments_dir, results_dir, demo, demo_sessions, demo_frames, session_defaults,
+  calibration, colour, detection, stereo, background, bundle, trajectory, spectrum]
 properties:
   experiments_dir:
     type: string
@@ -32,3 +33,63 @@ properties:
   session_defaults:
     type: object
     description: study-wide defaults for session.yaml keys; a session's own file wins
+  calibration:
+    type: object
+  colour:
+    type: object
+    additionalProperties: false
+    properties:
+      background_n_components: {type: [integer, "null"], minimum: 1}
+      tool_n_components: {type: [integer, "null"], minimum: 1}
+      max_components: {type: integer, minimum: 1}
+  detection:
+    type: object
+    additionalProperties: false
+    properties:
+      threshold: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+      coarse_threshold: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+      downsample: {type: integer, minimum: 1, maximum: 4}
+      progress_every: {type: number, exclusiveMinimum: 0, maximum: 1}
+  stereo:
+    type: object
+    additionalProperties: false
+    properties:
+      max_epipolar_px: {type: number, exclusiveMinimum: 0}
+      depth_gate_mm: {type: number, exclusiveMinimum: 0}
+      refine_triangulation: {type: boolean}
+  background:
+    type: object
+    additionalProperties: false
+    properties:
+      template_frames: {type: integer, minimum: 1}
+      gate_px: {type: number, exclusiveMinimum: 0}
+      min_markers: {type: integer, minimum: 3}
+      max_rms_px: {type: number, exclusiveMinimum: 0}
+  bundle:
+    type: object
+    additionalProperties: false
+    properties:
+      window: {type: integer, minimum: 2}
+      overlap: {type: integer, minimum: 0}
+      loss: {enum: [linear, soft_l1, huber, cauchy, arctan]}
+      f_scale_px: {type: number, exclusiveMinimum: 0}
+      outlier_px: {type: number, exclusiveMinimum: 0}
+      inlier_mm: {type: number, exclusiveMinimum: 0}
+  trajectory:
+    type: object
+    additionalProperties: false
+    properties:
+      method: {enum: [rigid_model, longest_track]}
+      gate_mm: {type: number, exclusiveMinimum: 0}
+      max_gap: {type: integer, minimum: 0}
+  spectrum:
+    type: object
+    additionalProperties: false
+    properties:
+      band_hz:
+        type: array
+        items: {type: number, exclusiveMinimum: 0}
+        minItems: 2
+        maxItems: 2
+      voluntary_cutoff_hz: {type: number, exclusiveMinimum: 0}
+      max_gap_s: {type: number, minimum: 0}

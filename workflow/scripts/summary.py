@@ -11,7 +11,7 @@ trajectory, trajectory_attrs = io.read_h5(snakemake.input.trajectory)
 _, spectrum_attrs = io.read_h5(snakemake.input.spectrum)
 truth_spectrum = truth_attrs = None
 if snakemake.input.truth:
-    truth, truth_attrs = io.read_h5(snakemake.input.truth)
+    truth, truth_attrs = io.read_h5(snakemake.input.truth[0])
     truth_spectrum = spectrum.tremor_spectrum(truth["tool_centroid"], truth_attrs["fps"], **spectrum_attrs["params"])
 summary = study.session_summary(
     session, meta, calibration_attrs=calibration_attrs, residual_mm=transforms["residual_mm"],

@@ -1,0 +1,10 @@
+from tremor import colour, io, plots
+
+io.log_to(snakemake.log[0])
+models = colour.read_markers(snakemake.input.markers)
+images, masks, _ = colour.load_annotations(snakemake.input.color_markers, "tool")
+params = snakemake.params.detection
+plots.colour_model_figure(
+    snakemake.output[0], images[0], models, masks={"tool": masks[0]}, title=snakemake.wildcards.session,
+    threshold=params["threshold"], coarse_threshold=params["coarse_threshold"], downsample=params["downsample"],
+)
