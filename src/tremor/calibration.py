@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tremor import io
+from tremor import io, rigid
 
 
 @dataclass
@@ -93,3 +93,600 @@ class StereoRig:
             data["K_left"], np.ravel(data["dist_left"]), data["K_right"], np.ravel(data["dist_right"]),
             data["R"], np.ravel(data["T"]), (width, height),
         )
+
+
+# Candidate camera models, simplest first. A stereo microscope is nearly
+# telecentric: focal length trades against depth, so every freed coefficient
+# must earn its place on held-out views.
+CAMERA_MODELS: dict[str, int] = {
+    "k1": cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3,
+    "k1k2": cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K3,
+    "k1k2_tangential": cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_FIX_K3,
+    "k1k2k3_tangential": cv2.CALIB_FIX_ASPECT_RATIO,
+    "free_aspect": 0,
+}
+
+_DETECT_FLAGS = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_LARGER
+_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-9)
+# The eight symmetries of a square grid, as integer matrices acting on (col, row).
+_SYMMETRIES = [np.array(m) for m in (
+    [[1, 0], [0, 1]], [[-1, 0], [0, -1]], [[-1, 0], [0, 1]], [[1, 0], [0, -1]],
+    [[0, 1], [1, 0]], [[0, -1], [-1, 0]], [[0, -1], [1, 0]], [[0, 1], [-1, 0]],
+)]
+
+
+def _size_name(shape: tuple[int, int]) -> str:
+    return f"{shape[0]}x{shape[1]}"
+
+
+def find_board(
+    image_grey: np.ndarray,
+    inner_corners: tuple[int, int],
+    *,
+    partial: bool = True,
+    refine: bool = True,
+    grid_tolerance: float = 0.35,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Find a checkerboard, or a part of it grown from a small seed.
+
+    Parameters
+    ----------
+    image_grey : (h, w) uint8 ndarray
+        The image.
+    inner_corners : (int, int)
+        Inner corners per row and per column (OpenCV ``patternSize``).
+    partial : bool
+        Where the whole grid is not found, look for a grid grown
+        from a 4 x 4 or 5 x 4 seed (a worn print, a board cut by the image edge).
+    refine : bool
+        Refine the corners with ``cornerSubPix`` (a window of 0.3 square);
+        otherwise keep the sector-based detector's own sub-pixel corners.
+    grid_tolerance : float
+        A grid is accepted when a homography fits every corner within this
+        fraction of a square (the exhaustive search can skip a column).
+
+    Returns
+    -------
+    object_points : (n, 3) float64 ndarray
+        Grid coordinates (col, row, 0) of the corners found, in squares. A
+        partial board's numbering starts at its own first corner, so its
+        offset within the board (and, for a square board, its orientation) is
+        unknown.
+    image_points : (n, 2) float32 ndarray
+        Sub-pixel corner positions, px.
+    None
+        When no grid is found. The grid found may be larger than
+        ``inner_corners`` (``CALIB_CB_LARGER``): the caller checks its size.
+    """
+    # The exhaustive search is slow and, on a whole board, can return a
+    # spurious larger grid: only the partial-board fallback uses it.
+    attempts = [(tuple(inner_corners), _DETECT_FLAGS)]
+    if partial:
+        # Small seeds grown with CALIB_CB_LARGER; the detector's growth is fragile, so a few seeds.
+        attempts += [(seed, _DETECT_FLAGS | cv2.CALIB_CB_EXHAUSTIVE) for seed in ((4, 4), (5, 4), (4, 5))]
+    for seed, flags in attempts:
+        found, corners, meta = cv2.findChessboardCornersSBWithMeta(image_grey, seed, flags)
+        if found and _is_grid(corners.reshape(meta.shape + (2,)), grid_tolerance):
+            break
+    else:
+        return None
+    rows, cols = meta.shape
+    corners = corners.reshape(-1, 1, 2).astype(np.float32)
+    if refine:
+        spacing = np.median(np.linalg.norm(np.diff(corners.reshape(rows, cols, 2), axis=1), axis=2))
+        # A window well inside one square, so that the neighbouring corners stay out of it.
+        half = int(np.clip(0.3 * spacing, 2, 11))
+        corners = cv2.cornerSubPix(image_grey, corners, (half, half), (-1, -1), _CRITERIA)
+    grid_rows, grid_cols = np.mgrid[0:rows, 0:cols]
+    object_points = np.column_stack([grid_cols.ravel(), grid_rows.ravel(), np.zeros(rows * cols)]).astype(float)
+    return object_points, corners.reshape(-1, 2)
+
+
+def _is_grid(corners: np.ndarray, tolerance: float) -> bool:
+    """Whether (rows, cols, 2) corners lie on a homography of their grid within ``tolerance`` squares."""
+    rows, cols = corners.shape[:2]
+    grid = np.stack(np.meshgrid(np.arange(cols), np.arange(rows)), -1).reshape(-1, 2).astype(np.float64)
+    pixels = corners.reshape(-1, 2).astype(np.float64)
+    H, _ = cv2.findHomography(grid, pixels)
+    if H is None:
+        return False
+    fitted = cv2.perspectiveTransform(grid.reshape(-1, 1, 2), H).reshape(-1, 2)
+    spacing = np.median(np.linalg.norm(np.diff(corners, axis=1), axis=2))
+    return bool(np.linalg.norm(fitted - pixels, axis=1).max() < tolerance * spacing)
+
+
+def _grid_shape(object_points: np.ndarray) -> tuple[int, int]:
+    """(cols, rows) of a grid found by :func:`find_board`."""
+    return int(object_points[:, 0].max()) + 1, int(object_points[:, 1].max()) + 1
+
+
+def pairs_in_folder(folder: str | os.PathLike) -> list[tuple[int, Path, Path]]:
+    """The calibration pairs of a folder: ``(n, left_path, right_path)`` by frame number.
+
+    Raises
+    ------
+    InputError
+        When the folder has no calibration folders or they hold no images.
+    """
+    left_dir, right_dir = io.calibration_folders(folder)
+    left, right = io.numbered_images(left_dir), io.numbered_images(right_dir)
+    if not left and not right:
+        raise io.InputError(f"{folder}: no calibration images in {left_dir.name}/ and {right_dir.name}/ "
+                            f"(expected <n>.png/.jpg/... files)")
+    return [(n, left.get(n), right.get(n)) for n in sorted(set(left) | set(right))]
+
+
+def detect_pairs(
+    pairs: list[tuple[int, Path | None, Path | None]],
+    inner_corners: tuple[int, int],
+    *,
+    partial: bool = True,
+    refine: bool = True,
+) -> dict:
+    """Find the board in every calibration pair.
+
+    Parameters
+    ----------
+    pairs : list of (n, left_path, right_path)
+        Explicit pairs (see :func:`pairs_in_folder`); a missing image is None.
+    inner_corners : (int, int)
+        Configured board (OpenCV ``patternSize``).
+    partial : bool
+        Accept partial boards.
+    refine : bool
+        Refine corners with ``cornerSubPix`` (see :func:`find_board`).
+
+    Returns
+    -------
+    dict
+        ``views``: list of ``{"n", "left", "right"}`` with ``(object_points,
+        image_points)`` per side (board units); ``skipped``: list of ``{"n",
+        "reason"}``; ``image_size``: (w, h); ``inner_corners``.
+
+    Raises
+    ------
+    InputError
+        An unreadable image, left and right of different sizes, or a board
+        of another size than configured in most views (the message names it).
+    """
+    inner_corners = tuple(int(v) for v in inner_corners)
+    views, skipped, image_size, shapes = [], [], None, []
+    for n, left_path, right_path in pairs:
+        if left_path is None or right_path is None:
+            skipped.append({"n": n, "reason": f"no {'left' if left_path is None else 'right'} image"})
+            continue
+        left_image, right_image = io.read_image(left_path, grey=True), io.read_image(right_path, grey=True)
+        if left_image.shape != right_image.shape:
+            raise io.InputError(f"{left_path} is {left_image.shape[1]}x{left_image.shape[0]} but {right_path} is "
+                                f"{right_image.shape[1]}x{right_image.shape[0]}: left and right images must have the same size")
+        size = (left_image.shape[1], left_image.shape[0])
+        if image_size is not None and size != image_size:
+            raise io.InputError(f"{left_path} is {size[0]}x{size[1]}, but earlier calibration images are "
+                                f"{image_size[0]}x{image_size[1]}: all calibration images must have the same size")
+        image_size = size
+        found = {side: find_board(image, inner_corners, partial=partial, refine=refine)
+                 for side, image in (("left", left_image), ("right", right_image))}
+        shapes += [_grid_shape(f[0]) for f in found.values() if f is not None]
+        missing = [side for side, f in found.items() if f is None]
+        if missing:
+            skipped.append({"n": n, "reason": f"board not found in the {' and '.join(missing)} image"})
+        else:
+            views.append({"n": n, **found})
+    _check_board_size(shapes, inner_corners, len(pairs), pairs)
+    return {"views": views, "skipped": skipped, "image_size": image_size, "inner_corners": inner_corners}
+
+
+def _check_board_size(shapes, inner_corners, n_pairs, pairs) -> None:
+    if not pairs:
+        return
+    folder = os.path.commonpath([str(p) for pair in pairs for p in pair[1:] if p is not None])
+    configured = {inner_corners, inner_corners[::-1]}
+    larger = [s for s in shapes if s[0] * s[1] > inner_corners[0] * inner_corners[1]
+              or max(s) > max(inner_corners)]
+    full = [s for s in shapes if s in configured]
+    if shapes and (len(larger) >= len(shapes) / 2 or len(full) < max(1, 2 * n_pairs) / 4):
+        found, count = max(((s, shapes.count(s)) for s in set(shapes)), key=lambda sc: sc[1])
+        if found not in configured and count >= len(shapes) / 2:
+            raise io.InputError(
+                f"{folder}: the checkerboard has {_size_name(found)} inner corners in {count} of {2 * n_pairs} "
+                f"images, not the configured {_size_name(inner_corners)}; set checkerboard.inner_corners to "
+                f"[{found[0]}, {found[1]}]")
+
+
+def _pose(object_points: np.ndarray, image_points: np.ndarray, K: np.ndarray, dist: np.ndarray):
+    """(R (3,3), t (3,)) of a planar board in one camera."""
+    _, rvec, tvec = cv2.solvePnP(object_points.astype(np.float64), image_points.astype(np.float64), K, dist,
+                                 flags=cv2.SOLVEPNP_IPPE)
+    return cv2.Rodrigues(rvec)[0], tvec.ravel()
+
+
+def _numbering_candidates(left_xy, right_xy, board):
+    """Every (symmetry, offset) that puts the right grid inside the board beside the left one."""
+    candidates = []
+    for M in _SYMMETRIES:
+        turned = right_xy @ M.T
+        turned = turned - turned.min(axis=0)
+        span = turned.max(axis=0)
+        for ox in range(-int(span[0]), int(left_xy[:, 0].max()) + 1):
+            for oy in range(-int(span[1]), int(left_xy[:, 1].max()) + 1):
+                union = np.vstack([left_xy, turned + (ox, oy)])
+                extent = tuple(union.max(axis=0) - union.min(axis=0) + 1)
+                if extent <= board or extent <= board[::-1] or (extent[0] <= board[0] and extent[1] <= board[1]) \
+                        or (extent[0] <= board[1] and extent[1] <= board[0]):
+                    candidates.append(turned + (ox, oy))
+    return candidates
+
+
+def board_fit_px(rig: StereoRig, object_points: np.ndarray, left_px: np.ndarray, right_px: np.ndarray) -> float:
+    """RMS px of a board triangulated, fitted rigidly with its true geometry, and reprojected into both cameras.
+
+    Small only where left and right corners really correspond and the rig
+    gives the board its true size, so it both checks a corner numbering and
+    tests a calibration on a pair it did not see.
+
+    Parameters
+    ----------
+    rig : StereoRig
+    object_points : (n, 3) ndarray
+        Board coordinates of the corners, mm.
+    left_px, right_px : (n, 2) ndarray
+        The same corners in each image (distorted px).
+    """
+    points = cv2.triangulatePoints(rig.P_left, rig.P_right, rig.undistort(left_px, "left").T.astype(float),
+                                   rig.undistort(right_px, "right").T.astype(float))
+    board = rigid.apply(rigid.fit_rigid(object_points, (points[:3] / points[3]).T), object_points)
+    errors = np.concatenate([rig.project(board, "left") - left_px, rig.project(board, "right") - right_px])
+    return float(np.sqrt(np.mean(errors ** 2)))
+
+
+def _relative_rotation_deg(view, right_xy, cameras) -> float:
+    R_l, _ = _pose(view["left"][0], view["left"][1], *cameras["left"])
+    R_r, _ = _pose(np.column_stack([right_xy, np.zeros(len(right_xy))]), view["right"][1], *cameras["right"])
+    return float(np.degrees(np.linalg.norm(cv2.Rodrigues(R_r @ R_l.T)[0])))
+
+
+def match_numbering(views: list[dict], cameras: dict, inner_corners: tuple[int, int], square_mm: float, *,
+                    tolerance: float = 0.25, image_size: tuple[int, int] | None = None) -> list[np.ndarray | None]:
+    """Number each right view's corners as the left view's (the same physical corner, the same coordinates).
+
+    A square board can be numbered from any of its corners and a partial one
+    has an unknown offset. Pairs showing the whole board in both images are
+    numbered by the symmetry with the smallest left-to-right rotation (so the
+    right camera must be turned less than 45 degrees from the left); a
+    first rig calibrated on them then numbers the partial pairs: of every
+    symmetry and offset that fits the board, the one whose triangulated
+    board has the board's true shape and size (:func:`board_fit_px`).
+
+    Parameters
+    ----------
+    views : list of dict
+        From :func:`detect_pairs`.
+    cameras : dict
+        ``{"left": (K, dist), "right": (K, dist)}``, first-pass intrinsics.
+    inner_corners : (int, int)
+        The board.
+    square_mm : float
+        Edge of one square, mm.
+    tolerance : float
+        A partial pair is accepted when its board fit is within this
+        fraction of a square (RMS px), and no other numbering is.
+    image_size : (int, int)
+        (w, h), px.
+
+    Returns
+    -------
+    list
+        Per view, (n, 2) right grid coordinates in the left view's numbering,
+        or None where no unambiguous numbering was found.
+    """
+    board = tuple(inner_corners)
+    numbering: list[np.ndarray | None] = [None] * len(views)
+    for i, view in enumerate(views):
+        if len(view["left"][0]) == len(view["right"][0]) == board[0] * board[1]:
+            candidates = [xy for xy in _numbering_candidates(view["left"][0][:, :2], view["right"][0][:, :2], board)
+                          if set(map(tuple, xy.astype(int))) == set(map(tuple, view["left"][0][:, :2].astype(int)))]
+            numbering[i] = min(candidates, key=lambda xy: _relative_rotation_deg(view, xy, cameras))
+    partial = [i for i, xy in enumerate(numbering) if xy is None]
+    if not partial or len(views) - len(partial) < 3:
+        return numbering
+    seen = [i for i, xy in enumerate(numbering) if xy is not None]
+    rig = _calibrate(_stereo_sets([views[i] for i in seen], [numbering[i] for i in seen], square_mm),
+                     image_size, CAMERA_MODELS["k1k2"])[0]
+    for i in partial:
+        view = views[i]
+        left_index = {tuple(p): k for k, p in enumerate(view["left"][0][:, :2].astype(int))}
+        spacing = np.median(np.linalg.norm(np.diff(view["right"][1], axis=0), axis=1))
+        scores = []
+        for xy in _numbering_candidates(view["left"][0][:, :2], view["right"][0][:, :2], board):
+            common = [(left_index[key], k) for k, key in enumerate(map(tuple, xy.astype(int))) if key in left_index]
+            if len(common) < 6:
+                continue
+            li, ri = np.array(common).T
+            scores.append((board_fit_px(rig, view["left"][0][li] * square_mm, view["left"][1][li],
+                                        view["right"][1][ri]), xy, len(li)))
+        # A numbering that overlaps the left view on only a few corners fits any rig: compare the largest overlaps.
+        most = max((count for _, _, count in scores), default=0)
+        scores = sorted(((fit, xy) for fit, xy, count in scores if count >= 0.6 * most), key=lambda s: s[0])
+        if scores and scores[0][0] < tolerance * spacing and (len(scores) == 1 or scores[1][0] > 2 * scores[0][0]):
+            numbering[i] = scores[0][1]
+    return numbering
+
+
+def _stereo_sets(views, numbering, square_mm):
+    """Per pair: left (obj, px), right (obj, px) in common numbering, and their common corners."""
+    sets = []
+    for view, right_xy in zip(views, numbering):
+        left_obj, left_px = view["left"][0] * square_mm, view["left"][1]
+        right_obj = np.column_stack([right_xy, np.zeros(len(right_xy))]) * square_mm
+        right_px = view["right"][1]
+        left_index = {tuple(np.round(p[:2] / square_mm).astype(int)): k for k, p in enumerate(left_obj)}
+        common = [(left_index[key], k) for k, key in enumerate(map(tuple, np.round(right_xy).astype(int)))
+                  if key in left_index]
+        li, ri = (np.array(c, dtype=int) for c in zip(*common)) if common else (np.zeros(0, int),) * 2
+        sets.append({
+            "n": view["n"], "partial": len(left_obj) != len(right_obj) or len(common) != len(left_obj),
+            "left": (left_obj.astype(np.float32), left_px.astype(np.float32)),
+            "right": (right_obj.astype(np.float32), right_px.astype(np.float32)),
+            "common": (left_obj[li].astype(np.float32), left_px[li].astype(np.float32), right_px[ri].astype(np.float32)),
+        })
+    return sets
+
+
+def initial_camera_matrix(object_points: list[np.ndarray], image_points: list[np.ndarray],
+                          image_size: tuple[int, int]) -> np.ndarray:
+    """(3, 3) camera matrix from board homographies, principal point at the image centre, square pixels.
+
+    Zhang's closed form reduced to the one unknown ``1 / f**2``: a nearly
+    telecentric microscope leaves OpenCV's ``initCameraMatrix2D`` (which
+    also solves for the aspect ratio) badly conditioned.
+
+    Parameters
+    ----------
+    object_points : list of (n, 3) ndarray
+        Board corners per view (z = 0), mm.
+    image_points : list of (n, 2) ndarray
+        The same corners in the image, px.
+    image_size : (int, int)
+        (w, h), px.
+    """
+    centre = np.array([[1.0, 0, -(image_size[0] - 1) / 2], [0, 1.0, -(image_size[1] - 1) / 2], [0, 0, 1.0]])
+    rows, rhs = [], []
+    for obj, img in zip(object_points, image_points):
+        H, _ = cv2.findHomography(np.asarray(obj, float)[:, :2], np.asarray(img, float).reshape(-1, 2))
+        if H is None:
+            continue
+        h = centre @ H
+        h /= np.linalg.norm(h[:2, :2])
+        h1, h2 = h[:, 0], h[:, 1]
+        rows += [h1[0] * h2[0] + h1[1] * h2[1], h1[0] ** 2 + h1[1] ** 2 - h2[0] ** 2 - h2[1] ** 2]
+        rhs += [-h1[2] * h2[2], -(h1[2] ** 2 - h2[2] ** 2)]
+    rows, rhs = np.array(rows), np.array(rhs)
+    inverse_f2 = float(rows @ rhs / (rows @ rows)) if len(rows) else 0.0
+    # Without perspective (fronto-parallel boards) the constraint vanishes: fall back to a 30 degree field.
+    f = 1 / np.sqrt(inverse_f2) if inverse_f2 > 0 else image_size[0] / (2 * np.tan(np.radians(15)))
+    return np.array([[f, 0, (image_size[0] - 1) / 2], [0, f, (image_size[1] - 1) / 2], [0, 0, 1.0]])
+
+
+def _mono(sets, side, image_size, flags, guess=None):
+    """(K, dist) of one camera: from a warm start ``guess`` or from :func:`initial_camera_matrix`."""
+    objects, pixels = [s[side][0] for s in sets], [s[side][1] for s in sets]
+    if guess is None:
+        K = initial_camera_matrix(objects, pixels, image_size)
+        # Focal length first, with the principal point held, then everything the model frees.
+        _, K, dist, _, _ = cv2.calibrateCamera(objects, pixels, image_size, K, np.zeros(5), criteria=_CRITERIA,
+                                               flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_PRINCIPAL_POINT)
+    else:
+        K, dist = guess
+    _, K, dist, _, _ = cv2.calibrateCamera(objects, pixels, image_size, K.copy(), np.ravel(dist).copy(),
+                                           flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS, criteria=_CRITERIA)
+    return K, dist.ravel()
+
+
+def _calibrate(sets, image_size, flags, poses=False, guess: StereoRig | None = None):
+    """Mono then joint stereo calibration, warm-started from ``guess``; returns (rig, rms, per-view (n, 2) RMS px[, board poses])."""
+    K_l, d_l = _mono(sets, "left", image_size, flags, None if guess is None else (guess.K_left, guess.dist_left))
+    K_r, d_r = _mono(sets, "right", image_size, flags, None if guess is None else (guess.K_right, guess.dist_right))
+    objects, left_px, right_px = zip(*(s["common"] for s in sets))
+    result = cv2.stereoCalibrateExtended(
+        list(objects), list(left_px), list(right_px), K_l, d_l, K_r, d_r, image_size, None, None,
+        flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS, criteria=_CRITERIA)
+    rms, K_l, d_l, K_r, d_r, R, T = result[:7]
+    rig = StereoRig(K_l, d_l.ravel(), K_r, d_r.ravel(), R, T.ravel(), tuple(image_size))
+    per_view = np.asarray(result[-1]).reshape(-1, 2)
+    if poses:
+        return rig, float(rms), per_view, list(zip(result[9], result[10]))
+    return rig, float(rms), per_view
+
+
+def epipolar_px(rig: StereoRig, sets) -> float:
+    """Mean distance (px, undistorted) of corners to the epipolar lines of their partners, both ways."""
+    left = np.concatenate([rig.undistort(s["common"][1], "left") for s in sets])
+    right = np.concatenate([rig.undistort(s["common"][2], "right") for s in sets])
+    tx = np.array([[0, -rig.T[2], rig.T[1]], [rig.T[2], 0, -rig.T[0]], [-rig.T[1], rig.T[0], 0]])
+    F = np.linalg.inv(rig.K_right).T @ tx @ rig.R @ np.linalg.inv(rig.K_left)
+    hl, hr = np.column_stack([left, np.ones(len(left))]), np.column_stack([right, np.ones(len(right))])
+    lines_r, lines_l = hl @ F.T, hr @ F
+    d_r = np.abs(np.sum(lines_r * hr, axis=1)) / np.linalg.norm(lines_r[:, :2], axis=1)
+    d_l = np.abs(np.sum(lines_l * hl, axis=1)) / np.linalg.norm(lines_l[:, :2], axis=1)
+    return float(np.mean(np.concatenate([d_l, d_r])))
+
+
+def _drop_outlier_corners(sets, image_size, factor) -> int:
+    """Drop, in place, common corners whose stereo residual exceeds ``factor`` times the RMS."""
+    rig, rms, _, poses = _calibrate(sets, image_size, CAMERA_MODELS["k1k2"], poses=True)
+    dropped = 0
+    for s, (rvec, tvec) in zip(sets, poses):
+        objects, left_px, right_px = s["common"]
+        board = objects @ cv2.Rodrigues(rvec)[0].T + np.ravel(tvec)
+        residual = np.maximum(np.linalg.norm(rig.project(board, "left") - left_px, axis=1),
+                              np.linalg.norm(rig.project(board, "right") - right_px, axis=1))
+        keep = residual <= factor * rms
+        if keep.sum() >= 6:
+            s["common"] = (objects[keep], left_px[keep], right_px[keep])
+            dropped += int((~keep).sum())
+    return dropped
+
+
+def _select_model(sets, image_size, models, folds, min_gain):
+    """Stepwise: free more coefficients only where the held-out error drops by ``min_gain``."""
+    fold_of = np.arange(len(sets)) % min(folds, len(sets))
+    scores, chosen = {}, None
+    for name in models:
+        errors = []
+        for fold in np.unique(fold_of):
+            train = [s for s, f in zip(sets, fold_of) if f != fold]
+            rig = _calibrate(train, image_size, CAMERA_MODELS[name])[0]
+            errors += [board_fit_px(rig, *s["common"]) for s, f in zip(sets, fold_of) if f == fold]
+        scores[name] = float(np.sqrt(np.mean(np.square(errors))))
+        if chosen is None or scores[name] < scores[chosen] * (1 - min_gain):
+            chosen = name
+    return chosen, scores
+
+
+def calibrate_detections(
+    detections: dict,
+    square_mm: float,
+    *,
+    source: str = "calibration images",
+    models: tuple[str, ...] = tuple(CAMERA_MODELS),
+    model: str | None = None,
+    folds: int = 3,
+    min_gain: float = 0.03,
+    reject_factor: float = 4.0,
+    reject_min_px: float = 0.5,
+    corner_factor: float = 3.0,
+) -> tuple[StereoRig, dict]:
+    """Calibrate the stereo rig from boards found by :func:`detect_pairs`.
+
+    Parameters
+    ----------
+    detections : dict
+        From :func:`detect_pairs`.
+    square_mm : float
+        Edge of one square, mm.
+    source : str
+        The folder, for messages.
+    models : tuple of str
+        Candidate models (keys of :data:`CAMERA_MODELS`), simplest first.
+    model : str, optional
+        Use this model and skip the held-out selection.
+    folds : int
+        Folds of the leave-views-out model selection.
+    min_gain : float
+        Relative drop of the held-out error a freer model must bring.
+    reject_factor, reject_min_px : float
+        A pair whose reprojection RMS exceeds both ``reject_factor`` times
+        the median pair's and ``reject_min_px`` is rejected.
+    corner_factor : float
+        A corner whose residual exceeds this times the RMS is dropped (a
+        worn print misplaces single corners).
+
+    Returns
+    -------
+    rig : StereoRig
+    report : dict
+        ``rms_px``, ``epipolar_px``, ``rms_left_px``, ``rms_right_px``,
+        ``pairs_used`` (list of n), ``partial`` (n of pairs with partial
+        boards), ``skipped``, ``rejected`` (``{"n", "reason"}``), ``model``,
+        ``model_flags``, ``held_out_px`` (per candidate model),
+        ``image_size``.
+
+    Raises
+    ------
+    InputError
+        Fewer than 3 usable pairs.
+    """
+    views, skipped, image_size = detections["views"], list(detections["skipped"]), detections["image_size"]
+
+    def enough(count):
+        if count < 3:
+            reasons = "; ".join(f"{s['n']}: {s['reason']}" for s in skipped) or "none found"
+            raise io.InputError(f"{source}: only {count} usable calibration pairs, at least 3 needed ({reasons})")
+
+    enough(len(views))
+    cameras = {side: _mono([{side: (v[side][0].astype(np.float32), v[side][1])} for v in views], side, image_size,
+                           CAMERA_MODELS["k1"]) for side in ("left", "right")}
+    numbering = match_numbering(views, cameras, detections["inner_corners"], square_mm, image_size=image_size)
+    for view, right_xy in zip(views, numbering):
+        if right_xy is None:
+            skipped.append({"n": view["n"], "reason": "partial board: no unambiguous match of its left and right corners "
+                                                       "(needs 3 whole-board pairs, and one numbering that fits the rig)"})
+    sets = [s for s in _stereo_sets([v for v, r in zip(views, numbering) if r is not None],
+                                    [r for r in numbering if r is not None], square_mm)
+            if len(s["common"][0]) >= 6]
+    enough(len(sets))
+    rejected = []
+    while True:
+        _, _, per_view = _calibrate(sets, image_size, CAMERA_MODELS["k1"])
+        error = per_view.max(axis=1)
+        limit = max(reject_factor * np.median(error), reject_min_px)
+        worst = int(error.argmax())
+        if error[worst] <= limit or len(sets) <= 3:
+            break
+        rejected.append({"n": sets[worst]["n"], "reason": f"reprojection RMS {error[worst]:.2f} px, above "
+                                                          f"{reject_factor:g} x the median pair's {np.median(error):.2f} px"})
+        sets.pop(worst)
+    dropped = _drop_outlier_corners(sets, image_size, corner_factor)
+    if model is None:
+        model, scores = _select_model(sets, image_size, models, folds, min_gain)
+    else:
+        scores = {}
+    rig, rms, per_view = _calibrate(sets, image_size, CAMERA_MODELS[model])
+    counts = np.array([len(s["common"][0]) for s in sets])
+    side_rms = np.sqrt((per_view ** 2 * counts[:, None]).sum(axis=0) / counts.sum())
+    report = {
+        "rms_px": rms, "epipolar_px": epipolar_px(rig, sets),
+        "rms_left_px": float(side_rms[0]), "rms_right_px": float(side_rms[1]),
+        "pairs_used": [s["n"] for s in sets], "partial": [s["n"] for s in sets if s["partial"]],
+        "skipped": skipped, "rejected": rejected, "corners_dropped": dropped,
+        "model": model, "model_flags": CAMERA_MODELS[model], "held_out_px": scores,
+        "image_size": tuple(image_size), "inner_corners": tuple(detections["inner_corners"]), "square_mm": square_mm,
+    }
+    return rig, report
+
+
+def calibrate_folder(
+    folder: str | os.PathLike,
+    inner_corners: tuple[int, int],
+    square_mm: float,
+    *,
+    partial: bool = True,
+    **params,
+) -> tuple[StereoRig, dict]:
+    """Calibrate the stereo rig from a folder of checkerboard pairs.
+
+    Parameters
+    ----------
+    folder : path-like
+        Holds ``Left_Imgs``/``Right_Imgs`` (or ``Left_Ims``/``Right_Ims``),
+        directly or under ``Calibration/``; images pair by frame number.
+    inner_corners : (int, int)
+        Inner corners per row, per column.
+    square_mm : float
+        Edge of one square, mm.
+    partial : bool
+        Accept partial boards.
+    **params
+        Passed to :func:`calibrate_detections`.
+
+    Returns
+    -------
+    rig : StereoRig
+    report : dict
+        See :func:`calibrate_detections`.
+    """
+    detections = detect_pairs(pairs_in_folder(folder), inner_corners, partial=partial)
+    return calibrate_detections(detections, square_mm, source=str(folder), **params)
+
+
+def write_calibration(path: str | os.PathLike, rig: StereoRig, report: dict, *, session: str, params: dict) -> Path:
+    """Write calibration.h5 (contract section 3) with the report's figures as attributes."""
+    attrs = {
+        "rms_px": report["rms_px"], "image_size": np.asarray(rig.image_size, dtype=int),
+        "pairs_used": len(report["pairs_used"]), "epipolar_px": report["epipolar_px"],
+        "rms_left_px": report["rms_left_px"], "rms_right_px": report["rms_right_px"],
+        "pairs": [int(n) for n in report["pairs_used"]], "partial_pairs": [int(n) for n in report["partial"]],
+        "skipped": report["skipped"], "rejected": report["rejected"],
+        "model": report["model"], "model_flags": int(report["model_flags"]), "held_out_px": report["held_out_px"],
+    }
+    return io.write_h5(path, rig.to_datasets(), session=session, params=params, attrs=attrs)

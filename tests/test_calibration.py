@@ -1,0 +1,154 @@
+"""Stereo calibration against the lab's views, OpenCV's sample pairs and simulated truth."""
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tremor import calibration, io
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+LAB = DATA / "lab_suturing_robot_05-04-17" / "Calibration"
+OPENCV = DATA / "opencv_stereo"
+LAB_SQUARE_MM = 2.137
+
+
+def _need(folder: Path) -> None:
+    if not folder.is_dir():
+        pytest.skip(f"{folder} not present")
+
+
+@pytest.fixture(scope="module")
+def lab_detections():
+    _need(LAB)
+    return calibration.detect_pairs(calibration.pairs_in_folder(LAB), (11, 11))
+
+
+@pytest.fixture(scope="module")
+def lab_calibration(lab_detections):
+    return calibration.calibrate_detections(lab_detections, LAB_SQUARE_MM, source=str(LAB))
+
+
+def _edge_lengths(rig, pair_view, numbering, square_mm):
+    """Triangulated lengths (mm) of the square edges between adjacent common corners of one pair."""
+    sets = calibration._stereo_sets([pair_view], [numbering], square_mm)[0]
+    objects, left_px, right_px = sets["common"]
+    points = cv2.triangulatePoints(rig.P_left, rig.P_right, rig.undistort(left_px, "left").T,
+                                   rig.undistort(right_px, "right").T)
+    xyz = (points[:3] / points[3]).T
+    index = {tuple(np.round(o[:2] / square_mm).astype(int)): k for k, o in enumerate(objects)}
+    return np.array([np.linalg.norm(xyz[index[(x + dx, y + dy)]] - xyz[k])
+                     for (x, y), k in index.items() for dx, dy in ((1, 0), (0, 1)) if (x + dx, y + dy) in index])
+
+
+def test_lab_uses_every_pair_with_a_physical_model(lab_calibration):
+    rig, report = lab_calibration
+    assert sorted(report["pairs_used"]) == sorted(n for n in io.numbered_images(LAB / "Left_Ims"))
+    assert 2207 in report["partial"]
+    assert report["rms_px"] <= 1.2
+    for K, dist in ((rig.K_left, rig.dist_left), (rig.K_right, rig.dist_right)):
+        assert abs(K[0, 0] / K[1, 1] - 1) < 0.01
+        assert np.all(np.abs(dist) < 5)
+    assert report["epipolar_px"] < report["rms_px"] * 2
+
+
+def test_lab_held_out_pairs_measure_the_square(lab_detections, lab_calibration):
+    rig, report = lab_calibration
+    views = [v for v in lab_detections["views"] if v["n"] in report["pairs_used"]]
+    cameras = {"left": (rig.K_left, rig.dist_left), "right": (rig.K_right, rig.dist_right)}
+    numbering = calibration.match_numbering(views, cameras, (11, 11), LAB_SQUARE_MM, image_size=rig.image_size)
+    sets = calibration._stereo_sets(views, numbering, LAB_SQUARE_MM)
+    errors = []
+    for k, (view, right_xy) in enumerate(zip(views, numbering)):
+        # The chosen model, warm-started from the full calibration, refitted without this pair.
+        fold_rig = calibration._calibrate(sets[:k] + sets[k + 1:], rig.image_size,
+                                          calibration.CAMERA_MODELS[report["model"]], guess=rig)[0]
+        errors.append(_edge_lengths(fold_rig, view, right_xy, LAB_SQUARE_MM) - LAB_SQUARE_MM)
+    errors = np.concatenate(errors)
+    print(f"held-out edge error mean {errors.mean():.4f} mm, sd {errors.std():.4f} mm, {len(errors)} edges")
+    assert abs(errors.mean()) < 0.005
+    assert errors.std() < 0.045
+
+
+def test_wrong_board_size_names_the_size_found():
+    _need(LAB)
+    pairs = calibration.pairs_in_folder(LAB)[:4]
+    with pytest.raises(io.InputError, match="11x11"):
+        calibration.detect_pairs(pairs, (10, 11))
+
+
+def test_opencv_sample_pairs():
+    _need(OPENCV)
+    pairs = [(int(p.stem[4:]), p, OPENCV / f"right{p.stem[4:]}.jpg") for p in sorted(OPENCV.glob("left*.jpg"))]
+    detections = calibration.detect_pairs(pairs, (9, 6))
+    assert not detections["skipped"] and all(len(v[side][0]) == 54 for v in detections["views"] for side in ("left", "right"))
+    rig, report = calibration.calibrate_detections(detections, 30.0, source=str(OPENCV))
+    assert len(report["pairs_used"]) >= 12
+    assert report["rms_px"] <= 0.45
+    assert abs(np.linalg.norm(rig.T) - 99.8) < 0.998
+
+
+def test_simulated_session_recovers_truth(tmp_path):
+    simulate = pytest.importorskip("tremor.simulate")
+    session_dir, truth_path = simulate.simulate_session(tmp_path, "sim", condition="manual", seed=3, n_frames=2)
+    truth = calibration.StereoRig.from_h5(truth_path)
+    board = io.load_yaml(session_dir / "session.yaml")["checkerboard"]
+    rig, report = calibration.calibrate_folder(session_dir, tuple(board["inner_corners"]), float(board["square_mm"]))
+    print(report["model"], report["rms_px"], report["rejected"], report["skipped"])
+    for K, K_true in ((rig.K_left, truth.K_left), (rig.K_right, truth.K_right)):
+        assert np.allclose(np.diag(K)[:2], np.diag(K_true)[:2], rtol=0.005)
+    assert abs(np.linalg.norm(rig.T) / np.linalg.norm(truth.T) - 1) < 0.005
+    angle = np.degrees(np.linalg.norm(cv2.Rodrigues(rig.R @ truth.R.T)[0]))
+    assert angle < 0.05
+    assert report["rms_px"] < 0.5
+
+
+def _write_pairs(folder: Path, images) -> None:
+    for side in ("Left_Imgs", "Right_Imgs"):
+        (folder / side).mkdir(parents=True, exist_ok=True)
+    for n, (left, right) in enumerate(images, start=1):
+        cv2.imwrite(str(folder / "Left_Imgs" / f"{n}.png"), left)
+        cv2.imwrite(str(folder / "Right_Imgs" / f"{n}.png"), right)
+
+
+def test_folder_without_images(tmp_path):
+    (tmp_path / "Left_Imgs").mkdir()
+    (tmp_path / "Right_Imgs").mkdir()
+    with pytest.raises(io.InputError, match="no calibration images"):
+        calibration.calibrate_folder(tmp_path, (9, 6), 2.0)
+
+
+def test_too_few_usable_pairs(tmp_path):
+    _need(OPENCV)
+    board = [(cv2.imread(str(OPENCV / f"left0{n}.jpg")), cv2.imread(str(OPENCV / f"right0{n}.jpg"))) for n in (1, 2)]
+    blank = np.full((480, 640, 3), 128, np.uint8)
+    _write_pairs(tmp_path, board + [(blank, blank)])
+    with pytest.raises(io.InputError, match=r"only 2 usable calibration pairs.*3: board not found"):
+        calibration.calibrate_folder(tmp_path, (9, 6), 30.0)
+
+
+def test_unreadable_image(tmp_path):
+    blank = np.full((48, 64), 128, np.uint8)
+    _write_pairs(tmp_path, [(blank, blank)])
+    (tmp_path / "Left_Imgs" / "1.png").write_bytes(b"not a png")
+    with pytest.raises(io.InputError, match=r"1\.png: cannot read"):
+        calibration.calibrate_folder(tmp_path, (9, 6), 2.0)
+
+
+def test_left_and_right_of_different_sizes(tmp_path):
+    _write_pairs(tmp_path, [(np.zeros((48, 64), np.uint8), np.zeros((40, 64), np.uint8))])
+    with pytest.raises(io.InputError, match="same size"):
+        calibration.calibrate_folder(tmp_path, (9, 6), 2.0)
+
+
+def test_write_calibration_follows_the_contract(tmp_path, lab_calibration):
+    rig, report = lab_calibration
+    path = calibration.write_calibration(tmp_path / "calibration.h5", rig, report, session="lab", params={"a": 1})
+    data, attrs = io.read_h5(path)
+    for key, shape in (("K_left", (3, 3)), ("K_right", (3, 3)), ("R", (3, 3)), ("T", (3,)),
+                       ("P_left", (3, 4)), ("P_right", (3, 4))):
+        assert data[key].shape == shape
+    assert attrs["pairs_used"] == len(report["pairs_used"])
+    assert tuple(attrs["image_size"]) == (1200, 900)
+    assert attrs["session"] == "lab" and attrs["rms_px"] == pytest.approx(report["rms_px"])
+    assert np.allclose(calibration.StereoRig.from_h5(path).T, rig.T)
