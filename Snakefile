@@ -16,7 +16,12 @@ configfile: "config/config.yaml"
 
 include: "workflow/rules/common.smk"
 include: "workflow/rules/simulate.smk"
+include: "workflow/rules/validate.smk"
 include: "workflow/rules/calibration.smk"
+include: "workflow/rules/markers.smk"
+include: "workflow/rules/motion.smk"
+include: "workflow/rules/spectrum.smk"
+include: "workflow/rules/study.smk"
 
 
 rule all:

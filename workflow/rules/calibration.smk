@@ -3,6 +3,8 @@
 
 rule calibration:
     input:
+        code=code("calibration", "validate"),
+        validation=result("validation.json"),
         session_yaml=session_file("session.yaml"),
         calibration=calibration_dir,
     output:

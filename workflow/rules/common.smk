@@ -1,5 +1,6 @@
 # Session discovery, configuration checks and input functions.
 
+import ast
 import os
 from pathlib import Path
 
@@ -81,9 +82,14 @@ def session_file(relative):
 
 
 def calibration_dir(wildcards):
+    """The session's Calibration folder (Snakemake names it as missing when it is absent)."""
+    folder = SESSIONS[wildcards.session]
     if wildcards.session in DEMO_SESSIONS:
-        return SESSIONS[wildcards.session] / "Calibration"
-    left, _ = tremor_io.calibration_folders(SESSIONS[wildcards.session])
+        return folder / "Calibration"
+    try:
+        left, _ = tremor_io.calibration_folders(folder)
+    except tremor_io.InputError:
+        return folder / "Calibration"
     return left.parent
 
 
@@ -112,3 +118,34 @@ def truth_file(wildcards):
     folder = SESSIONS[wildcards.session]
     truth = folder.parent / f"{folder.name}.truth.h5"
     return [str(truth)] if wildcards.session in DEMO_SESSIONS or truth.exists() else []
+
+
+PACKAGE = Path(workflow.basedir) / "src" / "tremor"
+
+
+def _imported_modules(name):
+    tree = ast.parse((PACKAGE / f"{name}.py").read_text())
+    found = set()
+    for node in ast.walk(tree):
+        # getattr: Snakemake's parser reserves the word after the dot.
+        source = getattr(node, "module", None) if isinstance(node, ast.ImportFrom) else None
+        if source and source.split(".")[0] == "tremor":
+            parts = source.split(".")
+            if len(parts) > 1:
+                found.add(parts[1])
+            else:
+                found.update(alias.name for alias in node.names if (PACKAGE / f"{alias.name}.py").exists())
+    return found
+
+
+def code(*modules):
+    """The package modules a rule runs, with what they import, as inputs:
+    Snakemake cannot see code imported from src/tremor otherwise, so an
+    edit there would not rerun the jobs it changes (and would rerun no others)."""
+    needed, todo = set(), list(modules)
+    while todo:
+        name = todo.pop()
+        if name not in needed:
+            needed.add(name)
+            todo.extend(_imported_modules(name))
+    return sorted(str(PACKAGE / f"{name}.py") for name in needed)

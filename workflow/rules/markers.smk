@@ -3,6 +3,8 @@
 
 rule colour_models:
     input:
+        code=code("colour"),
+        validation=result("validation.json"),
         color_markers=session_file("Color_Markers"),
     output:
         result("markers.h5"),
@@ -17,6 +19,7 @@ rule colour_models:
 
 rule colour_figure:
     input:
+        code=code("plots"),
         markers=result("markers.h5"),
         color_markers=session_file("Color_Markers"),
     output:
@@ -37,6 +40,8 @@ rule colour_figure:
 
 rule detections:
     input:
+        code=code("detection"),
+        validation=result("validation.json"),
         markers=result("markers.h5"),
         left_video=session_file("left_video.avi"),
         right_video=session_file("right_video.avi"),
@@ -53,6 +58,7 @@ rule detections:
 
 rule points3d:
     input:
+        code=code("background", "validate"),
         detections=result("detections.h5"),
         calibration=result("calibration.h5"),
         session_yaml=session_file("session.yaml"),

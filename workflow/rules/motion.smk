@@ -3,6 +3,7 @@
 
 rule transforms:
     input:
+        code=code("bundle"),
         points3d=result("points3d.h5"),
         calibration=result("calibration.h5"),
     output:
@@ -18,6 +19,7 @@ rule transforms:
 
 rule trajectory:
     input:
+        code=code("tool", "validate"),
         points3d=result("points3d.h5"),
         transforms=result("transforms.h5"),
         session_yaml=session_file("session.yaml"),

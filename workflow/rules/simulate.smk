@@ -2,6 +2,8 @@
 
 
 rule simulate_session:
+    input:
+        code=code("simulate"),
     output:
         session_yaml=str(DEMO_DIR / "{session}" / "session.yaml"),
         left_video=str(DEMO_DIR / "{session}" / "left_video.avi"),

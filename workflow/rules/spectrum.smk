@@ -3,7 +3,8 @@
 
 rule spectrum:
     input:
-        result("trajectory.h5"),
+        code=code("spectrum"),
+        trajectory=result("trajectory.h5"),
     output:
         result("spectrum.h5"),
     params:
@@ -17,6 +18,7 @@ rule spectrum:
 
 rule summary:
     input:
+        code=code("study", "spectrum", "validate"),
         session_yaml=session_file("session.yaml"),
         calibration=result("calibration.h5"),
         transforms=result("transforms.h5"),

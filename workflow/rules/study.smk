@@ -3,7 +3,8 @@
 
 rule study_table:
     input:
-        per_session("summary.json"),
+        code=code("study"),
+        summaries=per_session("summary.json"),
     output:
         table=str(RESULTS / "study" / "tremor_summary.tsv"),
         comparison=str(RESULTS / "study" / "comparison.json"),

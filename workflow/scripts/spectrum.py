@@ -1,7 +1,7 @@
 from tremor import io, spectrum
 
 io.log_to(snakemake.log[0])
-xyz, fps = spectrum.load_trajectory(snakemake.input[0])
+xyz, fps = spectrum.load_trajectory(snakemake.input.trajectory)
 params = snakemake.params.spectrum
 result = spectrum.tremor_spectrum(xyz, fps, **params)
 spectrum.write_spectrum(snakemake.output[0], result, session=snakemake.wildcards.session, params=params)

@@ -1,0 +1,80 @@
+# Figures: per session (trajectory, motion compensation, triangulation, spectrum), per study, and the QA video.
+
+# Until config.yaml and its schema carry a `figures` section, these defaults apply.
+FIGURES = config.get("figures", {"marker_frame": None, "neighbours": 2, "min_freq_hz": 1.0, "qa_trail": 15})
+
+
+def session_figure(name, caption):
+    return report(
+        result(f"figures/{name}.png"),
+        caption=f"../report/{caption}.rst",
+        category="Sessions",
+        subcategory="{session}",
+    )
+
+
+rule session_figures:
+    input:
+        trajectory=result("trajectory.h5"),
+        spectrum=result("spectrum.h5"),
+        points3d=result("points3d.h5"),
+        transforms=result("transforms.h5"),
+        truth=truth_file,
+    output:
+        trajectory=session_figure("trajectory", "trajectory"),
+        tremor_free=session_figure("tremor_free", "tremor_free"),
+        background=session_figure("background_compensation", "background_compensation"),
+        distances=session_figure("marker_distances", "marker_distances"),
+        spectrum=session_figure("spectrum", "spectrum"),
+    params:
+        figures=FIGURES,
+    log:
+        log("session_figures"),
+    threads: 1
+    script:
+        "../scripts/session_figures.py"
+
+
+rule study_figures:
+    input:
+        summaries=per_session("summary.json"),
+        spectra=per_session("spectrum.h5"),
+        comparison=str(RESULTS / "study" / "comparison.json"),
+    output:
+        spectra=report(
+            str(RESULTS / "study" / "figures" / "spectra.png"),
+            caption="../report/study_spectra.rst",
+            category="Study",
+            subcategory="Figures",
+        ),
+        measures=report(
+            str(RESULTS / "study" / "figures" / "measures.png"),
+            caption="../report/study_measures.rst",
+            category="Study",
+            subcategory="Figures",
+        ),
+    params:
+        figures=FIGURES,
+    log:
+        str(RESULTS / "logs" / "study" / "study_figures.log"),
+    threads: 1
+    script:
+        "../scripts/study_figures.py"
+
+
+rule qa_video:
+    input:
+        left_video=session_file("left_video.avi"),
+        detections=result("detections.h5"),
+        points3d=result("points3d.h5"),
+        trajectory=result("trajectory.h5"),
+        calibration=result("calibration.h5"),
+    output:
+        result("qa_video.avi"),
+    params:
+        figures=FIGURES,
+    log:
+        log("qa_video"),
+    threads: 1
+    script:
+        "../scripts/qa_video.py"
