@@ -48,8 +48,8 @@ background:
   max_rms_px: 1.5                 # a fit with a larger reprojection RMS is rejected
 
 bundle:
-  window: 80                      # frames per bundle-adjustment window
-  overlap: 20                     # frames shared by neighbouring windows
+  window: 500                     # frames solved together (memory only: with the shared structure fixed, frames are independent)
+  structure_frames: 150           # frames spread over the video that estimate the background structure
   loss: soft_l1                   # robust loss of scipy.optimize.least_squares
   f_scale_px: 1.0                 # scale of the robust loss, px
   outlier_px: 3.0                 # observations further than this from the fit are dropped

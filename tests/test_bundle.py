@@ -185,19 +185,17 @@ def test_sparse_frames_are_flagged_and_interpolated(scene):
     assert np.isfinite(result["residual_mm"]).all()
 
 
-def test_result_does_not_depend_on_window_start(scene):
+def test_result_does_not_depend_on_the_batch_size(scene):
     frames = slice(0, 140)
-    kwargs = dict(window=40, overlap=10)
     args = [scene[k][frames] for k in ("background", "px_left", "px_right", "observed_left", "observed_right")]
     T_initial = scene["result"]["T_initial"][frames]
-    results = []
-    for offset in (0, 7):
-        results.append(bundle.bundle_adjust(scene["rig"], *args, T_initial, window_offset=offset, structure_frames=40, **kwargs))
+    results = [bundle.bundle_adjust(scene["rig"], *args, T_initial, window=window, structure_frames=40)
+               for window in (140, 33)]
     centre = np.tile(scene["markers_first"].mean(0), (140, 1))
     shift = np.linalg.norm(bundle.apply_per_frame(results[0]["T_to_first"], centre)
                            - bundle.apply_per_frame(results[1]["T_to_first"], centre), axis=1)
-    print(f"\nwindow-start difference max {shift.max():.2e} mm")
-    assert shift.max() < 1e-4
+    print(f"\nbatch-size difference max {shift.max():.2e} mm")
+    assert shift.max() < 1e-6
 
 
 def test_known_background_displacements_are_measured():
@@ -214,7 +212,7 @@ def test_known_background_displacements_are_measured():
     keep = np.ones(n_frames, dtype=bool)
     keep[data["sparse_frames"][data["sparse_frames"] < n_frames]] = False
     result = bundle.compensate(data["rig"], data["background"], data["px_left"], data["px_right"],
-                               data["observed_left"], data["observed_right"], window=20, overlap=6)
+                               data["observed_left"], data["observed_right"])
     stabilised = bundle.apply_per_frame(result["T_to_first"], data["background"])
     movement = np.linalg.norm(np.nanmean(stabilised - data["background"], axis=1), axis=1)
     for k, true in enumerate(steps[1:], start=1):

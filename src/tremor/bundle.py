@@ -10,14 +10,13 @@ Two stages:
    triangulated markers onto frame 0's.
 2. :func:`bundle_adjust` - the markers' shared 3D structure in frame 0's
    coordinates is estimated once (a joint bundle adjustment over frame 0 and
-   a bounded, evenly spread set of frames), then sliding windows refine every
+   a bounded, evenly spread set of frames), then every
    frame's transform by minimising the robust reprojection error, in pixels,
    of the observed markers in both cameras with that structure held fixed.
-   Frame 0 is the identity by definition, so every window is anchored to
-   frame 0's coordinates through the shared structure, and each frame keeps
-   the result of the window where it is most central: the result does not
-   depend on where the windows start, and the cost grows linearly with the
-   number of frames.
+   With the structure fixed the frames are independent (no temporal prior,
+   which would bias the tremor band), so every frame is anchored to frame
+   0's coordinates through the shared structure and the cost grows linearly
+   with the number of frames.
 """
 from __future__ import annotations
 
@@ -32,7 +31,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from tremor import io
 from tremor.calibration import StereoRig
-from tremor.rigid import apply, fit_rigid_robust
+from tremor.rigid import fit_rigid_robust
 
 
 def _session_prefix(session: str) -> str:
@@ -200,71 +199,121 @@ def _to_first(params: np.ndarray) -> np.ndarray:
 
 
 class _Observations:
-    """Observed background pixels, flattened: one row per (frame, marker, side)."""
+    """Observed background pixels, flattened: one row per (frame, marker, camera).
 
-    def __init__(self, px_left, px_right, observed_left, observed_right, usable_markers):
-        rows = []
-        for side, px, observed in (("left", px_left, observed_left), ("right", px_right, observed_right)):
+    The pixels are undistorted once, so that the projection is a pinhole
+    ``M @ x + p`` with an analytic Jacobian; the distortion is small, so the
+    pixel noise stays isotropic.
+    """
+
+    def __init__(self, rig, px_left, px_right, observed_left, observed_right, usable_markers):
+        parts = []
+        for camera, (side, px, observed) in enumerate(
+                (("left", px_left, observed_left), ("right", px_right, observed_right))):
             valid = observed & np.isfinite(px).all(2) & usable_markers[None, :]
             frame, marker = np.nonzero(valid)
-            rows.append((side, frame, marker, px[frame, marker]))
-        self.sides = rows
+            parts.append((frame, marker, np.full(len(frame), camera), rig.undistort(px[frame, marker], side)))
+        self.frame, self.marker, self.camera, self.px = (np.concatenate(a) for a in zip(*parts))
+        (M_left, p_left), (M_right, p_right) = (rig.K_left, np.zeros(3)), (rig.K_right @ rig.R, rig.K_right @ rig.T)
+        self.M = np.stack([M_left, M_right])
+        self.p = np.stack([p_left, p_right])
 
-    def select(self, frames: np.ndarray) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
-        """Observations of ``frames`` with frame indices renumbered 0..len(frames)-1."""
-        lookup = np.full(max(int(frames.max()) + 1, 1), -1)
-        lookup[frames] = np.arange(len(frames))
-        out = []
-        for side, frame, marker, px in self.sides:
-            keep = frame <= frames.max()
-            keep[keep] = lookup[frame[keep]] >= 0
-            out.append((side, lookup[frame[keep]], marker[keep], px[keep]))
+    def subset(self, keep: np.ndarray, frame: np.ndarray | None = None) -> "_Observations":
+        """The rows ``keep``, optionally with their frames renumbered to ``frame``."""
+        out = object.__new__(_Observations)
+        out.frame = self.frame[keep] if frame is None else frame
+        out.marker, out.camera, out.px = self.marker[keep], self.camera[keep], self.px[keep]
+        out.M, out.p = self.M, self.p
         return out
 
-
-def _reprojection(rig: StereoRig, frame_params: np.ndarray, structure: np.ndarray, observations) -> np.ndarray:
-    """Pixel residuals (observed - projected), flattened over the observations."""
-    rotation, translation = _poses_to_camera(frame_params)
-    residuals = []
-    for side, frame, marker, px in observations:
-        if len(frame) == 0:
-            continue
-        camera_points = np.einsum("kij,kj->ki", rotation[frame], structure[marker]) + translation[frame]
-        residuals.append((rig.project(camera_points, side) - px).ravel())
-    return np.concatenate(residuals) if residuals else np.zeros(0)
+    def project(self, rotation: np.ndarray, translation: np.ndarray, structure: np.ndarray):
+        """Residuals (k, 2) observed - projected, and the camera points (k, 3) and homogeneous pixels (k, 3)."""
+        camera_points = np.einsum("kij,kj->ki", rotation[self.frame], structure[self.marker]) + translation[self.frame]
+        h = np.einsum("kij,kj->ki", self.M[self.camera], camera_points) + self.p[self.camera]
+        return self.px - h[:, :2] / h[:, 2:3], camera_points, h
 
 
-def _drop_outliers(observations, residuals: np.ndarray, outlier_px: float):
-    """Observations whose reprojection error is at most ``outlier_px`` (residuals as from :func:`_reprojection`)."""
-    error = np.linalg.norm(residuals.reshape(-1, 2), axis=1)
-    kept, start = [], 0
-    for side, frame, marker, px in observations:
-        keep = error[start:start + len(frame)] <= outlier_px
-        start += len(frame)
-        kept.append((side, frame[keep], marker[keep], px[keep]))
-    return kept
+def _robust_weights(residuals: np.ndarray, loss: str, f_scale_px: float) -> np.ndarray:
+    """IRLS weights rho'(z), z = (|r| / f_scale)^2, of least_squares' named losses."""
+    z = np.sum(residuals ** 2, axis=1) / f_scale_px ** 2
+    if loss == "linear":
+        return np.ones_like(z)
+    if loss == "soft_l1":
+        return 1.0 / np.sqrt(1.0 + z)
+    if loss == "huber":
+        return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + z)
+    raise ValueError(f"loss must be one of linear, soft_l1, huber, cauchy, not {loss!r}")
 
 
-def _sparsity(observations, n_frames_free: int, frame_free_index: np.ndarray, n_structure: int) -> coo_matrix:
+def _resect(observations, params0, structure, *, loss, f_scale_px, outlier_px, iterations=15, fixed=()):
+    """Every frame's pose with the structure fixed: batched robust Gauss-Newton.
+
+    With the structure fixed the frames are independent, so all of them are
+    solved at once: one (6, 6) normal-equation system per frame, built with
+    ``bincount`` and solved by one batched ``np.linalg.solve``. Hand-written
+    because ``least_squares`` over thousands of decoupled 6-parameter blocks
+    costs far more than the blocks themselves. Two passes: the second without
+    the observations the first left beyond ``outlier_px`` (wrong blobs).
+
+    Returns the (n, 6) poses and the (k,) bool observations kept.
+    """
+    n = len(params0)
+    rotation, translation = _poses_to_camera(params0)
+    keep = np.ones(len(observations.frame), dtype=bool)
+    free = np.ones(n, dtype=bool)
+    free[list(fixed)] = False
+    for _ in range(2):
+        obs = observations.subset(keep)
+        # Three markers (in either camera) fix a pose; fewer leave it to interpolation.
+        pairs = np.unique(obs.frame * (int(obs.marker.max(initial=0)) + 1) + obs.marker)
+        solvable = free & (np.bincount(pairs // (int(obs.marker.max(initial=0)) + 1), minlength=n) >= 3)
+        for _ in range(iterations):
+            residual, y, h = obs.project(rotation, translation, structure)
+            M = obs.M[obs.camera]
+            d_uv = (M[:, :2, :] - (h[:, :2] / h[:, 2:3])[:, :, None] * M[:, 2:3, :]) / h[:, 2, None, None]
+            # Left-multiplied update exp(w) (R x + t) + dt: d(y)/dw = -[y]x.
+            J = np.concatenate([np.cross(y[:, None, :], d_uv), d_uv], axis=2)
+            w = _robust_weights(residual, loss, f_scale_px)
+            H_obs = np.einsum("kai,kaj->kij", J * w[:, None, None], J).reshape(len(w), 36)
+            g_obs = np.einsum("kai,ka->ki", J * w[:, None, None], residual)
+            H = np.stack([np.bincount(obs.frame, H_obs[:, c], minlength=n) for c in range(36)], 1).reshape(n, 6, 6)
+            g = np.stack([np.bincount(obs.frame, g_obs[:, c], minlength=n) for c in range(6)], 1)
+            step = np.zeros((n, 6))
+            if not solvable.any():
+                break
+            # Jacobi scaling: rotations and translations differ by ~f in the Jacobian.
+            scale = 1.0 / np.sqrt(np.maximum(np.einsum("kii->ki", H[solvable]), 1e-300))
+            scaled = H[solvable] * scale[:, :, None] * scale[:, None, :] + 1e-12 * np.eye(6)
+            step[solvable] = scale * np.linalg.solve(scaled, (g[solvable] * scale)[:, :, None])[:, :, 0]
+            turn = Rotation.from_rotvec(step[:, :3]).as_matrix()
+            rotation = turn @ rotation
+            translation = np.einsum("kij,kj->ki", turn, translation) + step[:, 3:]
+            # Gauss-Newton converges quadratically: steps this small are far below the noise.
+            if np.abs(step[:, :3]).max() < 1e-9 and np.abs(step[:, 3:]).max() < 1e-7:
+                break
+        residual, _, _ = observations.project(rotation, translation, structure)
+        keep = np.linalg.norm(residual, axis=1) <= outlier_px
+    params = np.hstack([Rotation.from_matrix(rotation).as_rotvec(), translation])
+    params[~free] = params0[~free]
+    return params, keep
+
+
+def _sparsity(frame_free_index: np.ndarray, frame: np.ndarray, marker: np.ndarray, n_frames_free: int,
+              n_structure: int) -> coo_matrix:
     """Jacobian sparsity: each residual depends on its frame's 6 pose and its marker's 3 structure columns."""
-    frame = np.concatenate([f for _, f, _, _ in observations])
-    marker = np.concatenate([m for _, _, m, _ in observations])
     rows = np.arange(2 * len(frame)).reshape(-1, 2)
     free = frame_free_index[frame]
-    row_parts, col_parts = [], []
     has_pose = free >= 0
     pose_cols = 6 * free[has_pose, None] + np.arange(6)
-    row_parts.append(np.repeat(rows[has_pose], 6, axis=1).ravel())
-    col_parts.append(np.tile(pose_cols, 2).ravel())
-    if n_structure:
-        structure_cols = 6 * n_frames_free + 3 * marker[:, None] + np.arange(3)
-        row_parts.append(np.repeat(rows, 3, axis=1).ravel())
-        col_parts.append(np.tile(structure_cols, 2).ravel())
-    r, c = np.concatenate(row_parts), np.concatenate(col_parts)
+    structure_cols = 6 * n_frames_free + 3 * marker[:, None] + np.arange(3)
+    r = np.concatenate([np.repeat(rows[has_pose], 6, axis=1).ravel(), np.repeat(rows, 3, axis=1).ravel()])
+    c = np.concatenate([np.tile(pose_cols, 2).ravel(), np.tile(structure_cols, 2).ravel()])
     return coo_matrix((np.ones(len(r), dtype=int), (r, c)), shape=(2 * len(frame), 6 * n_frames_free + 3 * n_structure))
 
 
-def _estimate_structure(rig, observations, frames, initial_params, structure0, *, loss, f_scale_px, max_nfev,
+def _estimate_structure(observations, frames, initial_params, structure0, *, loss, f_scale_px, max_nfev,
                         outlier_px):
     """Joint bundle adjustment of the structure and the poses of ``frames`` (frame 0 held at identity).
 
@@ -272,62 +321,33 @@ def _estimate_structure(rig, observations, frames, initial_params, structure0, *
     beyond ``outlier_px`` (wrong blobs), whose pull the robust loss only
     bounds.
     """
-    selected = observations.select(frames)
+    lookup = np.full(int(observations.frame.max()) + 1, -1)
+    frames = frames[frames < len(lookup)]
+    lookup[frames] = np.arange(len(frames))
+    keep = lookup[observations.frame] >= 0
+    selected = observations.subset(keep, lookup[observations.frame[keep]])
     free = frames != 0
     free_index = np.where(free, np.cumsum(free) - 1, -1)
     n_free = int(free.sum())
-    fixed_params = initial_params.copy()
+    fixed_params = initial_params[: len(frames)].copy()
 
-    def residuals(x):
+    def residuals(x, obs):
         params = fixed_params.copy()
         params[free] = x[: 6 * n_free].reshape(-1, 6)
-        return _reprojection(rig, params, x[6 * n_free:].reshape(-1, 3), selected)
+        rotation, translation = _poses_to_camera(params)
+        return obs.project(rotation, translation, x[6 * n_free:].reshape(-1, 3))[0].ravel()
 
-    x = np.concatenate([initial_params[free].ravel(), structure0.ravel()])
+    x = np.concatenate([fixed_params[free].ravel(), structure0.ravel()])
     for _ in range(2):
         solution = least_squares(
-            residuals, x, jac_sparsity=_sparsity(selected, n_free, free_index, len(structure0)), loss=loss,
-            f_scale=f_scale_px, x_scale="jac", method="trf", tr_solver="lsmr", max_nfev=max_nfev,
+            residuals, x, args=(selected,), loss=loss, f_scale=f_scale_px, x_scale="jac", method="trf",
+            tr_solver="lsmr", max_nfev=max_nfev,
+            jac_sparsity=_sparsity(free_index, selected.frame, selected.marker, n_free, len(structure0)),
         )
         x = solution.x
-        selected = _drop_outliers(selected, solution.fun, outlier_px)
+        inlier = np.linalg.norm(solution.fun.reshape(-1, 2), axis=1) <= outlier_px
+        selected = selected.subset(inlier)
     return x[6 * n_free:].reshape(-1, 3)
-
-
-def _solve_window(rig, selected, params0, structure, *, loss, f_scale_px, max_nfev, fix_first, outlier_px):
-    """Refine the poses of one window's frames with the structure fixed (two passes, as the structure)."""
-    n = len(params0)
-    free = np.ones(n, dtype=bool)
-    if fix_first:
-        free[0] = False
-    free_index = np.where(free, np.cumsum(free) - 1, -1)
-    n_free = int(free.sum())
-    if n_free == 0 or sum(len(f) for _, f, _, _ in selected) == 0:
-        return params0
-
-    def residuals(x):
-        params = params0.copy()
-        params[free] = x.reshape(-1, 6)
-        return _reprojection(rig, params, structure, selected)
-
-    x = params0[free].ravel()
-    for _ in range(2):
-        solution = least_squares(
-            residuals, x, jac_sparsity=_sparsity(selected, n_free, free_index, 0),
-            loss=loss, f_scale=f_scale_px, x_scale="jac", method="trf", tr_solver="lsmr",
-            ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev,
-        )
-        x = solution.x
-        selected = _drop_outliers(selected, solution.fun, outlier_px)
-    params = params0.copy()
-    params[free] = x.reshape(-1, 6)
-    return params
-
-
-def _window_starts(n_frames: int, window: int, overlap: int, offset: int) -> range:
-    """Window starts every ``window - overlap`` frames, shifted by ``offset`` (the first may start before 0)."""
-    step = window - overlap
-    return range(-(offset % step), n_frames, step)
 
 
 def bundle_adjust(
@@ -339,9 +359,8 @@ def bundle_adjust(
     observed_right: np.ndarray,
     T_initial: np.ndarray,
     *,
-    window: int = 80,
-    overlap: int = 20,
-    window_offset: int = 0,
+    window: int = 500,
+    overlap: int = 0,
     loss: str = "soft_l1",
     f_scale_px: float = 1.0,
     structure_frames: int = 150,
@@ -350,11 +369,14 @@ def bundle_adjust(
     max_nfev: int = 100,
     session: str = "",
 ) -> dict[str, np.ndarray]:
-    """Sliding-window bundle adjustment of the microscope motion.
+    """Bundle adjustment of the microscope motion.
 
     Minimises the reprojection error, in pixels, of the observed background
     markers in both cameras over each frame's rigid transform, with one
-    shared structure of the markers in frame 0's coordinates.
+    shared structure of the markers in frame 0's coordinates: the structure
+    from a joint adjustment over frame 0 and a bounded, evenly spread set of
+    frames, then every frame's transform with the structure fixed (the frames
+    are then independent, so the cost grows linearly with their number).
 
     Parameters
     ----------
@@ -372,15 +394,14 @@ def bundle_adjust(
     T_initial : (n_frames, 4, 4) ndarray
         Initial transforms (:func:`initial_transforms`).
     window : int
-        Frames per window.
+        Frames solved together in the per-frame stage; bounds its memory
+        only (the frames are independent there, so the result does not
+        depend on it).
     overlap : int
-        Frames shared by consecutive windows; each frame keeps the result of
-        the window where it is most central.
-    window_offset : int
-        Shifts the window boundaries by this many frames (the result does not
-        depend on it; exposed to check that).
+        Accepted for configurations of the former sliding-window version;
+        without effect.
     loss : str
-        Robust loss of ``scipy.optimize.least_squares``.
+        Robust loss, as named by ``scipy.optimize.least_squares``.
     f_scale_px : float
         Residual scale of the robust loss, px.
     structure_frames : int
@@ -390,10 +411,9 @@ def bundle_adjust(
         Inlier markers a frame needs for its own transform; frames with fewer
         are interpolated from their neighbours and flagged.
     outlier_px : float
-        Reprojection error above which an observation counts as an outlier
-        when judging a frame, px.
+        Reprojection error above which an observation is dropped, px.
     max_nfev : int
-        Function evaluations per least-squares solve, at most.
+        Function evaluations of the structure's least-squares solve, at most.
     session : str
         Session id, for messages.
 
@@ -423,66 +443,51 @@ def bundle_adjust(
     ):
         if array.shape != shape:
             raise io.InputError(f"{prefix}{name} must have shape {shape}, got {array.shape}")
-    if not 0 <= overlap < window:
-        raise ValueError(f"overlap must be in [0, window), got overlap={overlap}, window={window}")
+    if window < 1:
+        raise ValueError(f"window must be at least 1, got {window}")
 
     finite_initial = np.isfinite(T_initial).all((1, 2))
     T_initial = interpolate_transforms(np.where(finite_initial[:, None, None], T_initial, np.eye(4)),
                                        finite_initial | (np.arange(n_frames) == 0))
     structure0 = _nanmedian(apply_per_frame(T_initial, background))
     usable = np.isfinite(structure0).all(1)
-    observations = _Observations(px_left, px_right, observed_left, observed_right, usable)
+    observations = _Observations(rig, px_left, px_right, observed_left, observed_right, usable)
     structure0 = np.where(usable[:, None], structure0, 0.0)
     params0 = _camera_params(T_initial)
 
-    per_frame = np.zeros(n_frames, dtype=int)
-    for _, frame, marker, _ in observations.sides:
-        np.add.at(per_frame, frame, 1)
+    per_frame = np.bincount(observations.frame, minlength=n_frames)
     candidates = np.flatnonzero(per_frame >= 2 * min_markers)
     candidates = candidates[candidates != 0]
     take = np.unique(np.linspace(0, len(candidates) - 1, min(structure_frames, len(candidates))).round().astype(int))
     structure_set = np.concatenate([[0], candidates[take]]) if len(candidates) else np.array([0])
-    structure = _estimate_structure(
-        rig, observations, structure_set, params0[structure_set], structure0,
-        loss=loss, f_scale_px=f_scale_px, max_nfev=max_nfev, outlier_px=outlier_px,
-    )
+    structure = structure0
+    if len(observations.frame):
+        structure = _estimate_structure(
+            observations, structure_set, params0[structure_set], structure0,
+            loss=loss, f_scale_px=f_scale_px, max_nfev=max_nfev, outlier_px=outlier_px,
+        )
 
     params = params0.copy()
-    best_centrality = np.full(n_frames, -np.inf)
-    for start in _window_starts(n_frames, window, overlap, window_offset):
-        frames = np.arange(max(start, 0), min(start + window, n_frames))
-        if len(frames) == 0:
+    kept = np.zeros(len(observations.frame), dtype=bool)
+    for start in range(0, n_frames, window):
+        frames = np.arange(start, min(start + window, n_frames))
+        rows = (observations.frame >= start) & (observations.frame < frames[-1] + 1)
+        if not rows.any():
             continue
-        solved = _solve_window(
-            rig, observations.select(frames), params0[frames], structure,
-            loss=loss, f_scale_px=f_scale_px, max_nfev=max_nfev, fix_first=frames[0] == 0, outlier_px=outlier_px,
-        )
-        # Distance to the nearer edge of the (unclipped) window: larger is more central.
-        centrality = np.minimum(frames - start, start + window - 1 - frames)
-        better = centrality > best_centrality[frames]
-        params[frames[better]] = solved[better]
-        best_centrality[frames[better]] = centrality[better]
+        chunk = observations.subset(rows, observations.frame[rows] - start)
+        params[frames], kept[rows] = _resect(chunk, params0[frames], structure, loss=loss, f_scale_px=f_scale_px,
+                                             outlier_px=outlier_px, fixed=(0,) if start == 0 else ())
     params[0] = 0.0
 
-    rms_px = np.full(n_frames, np.nan)
-    inlier_markers = np.zeros(n_frames, dtype=int)
-    inlier_sets = [set() for _ in range(n_frames)]
-    squared = np.zeros(n_frames)
-    counts = np.zeros(n_frames)
-    for side, frame, marker, px in observations.sides:
-        if len(frame) == 0:
-            continue
-        rotation, translation = _poses_to_camera(params[frame])
-        camera_points = np.einsum("kij,kj->ki", rotation, structure[marker]) + translation
-        error = np.linalg.norm(rig.project(camera_points, side) - px, axis=1)
-        inlier = error <= outlier_px
-        np.add.at(squared, frame[inlier], error[inlier] ** 2)
-        np.add.at(counts, frame[inlier], 1)
-        for f, m in zip(frame[inlier], marker[inlier]):
-            inlier_sets[f].add(int(m))
-    inlier_markers[:] = [len(s) for s in inlier_sets]
-    has = counts > 0
-    rms_px[has] = np.sqrt(squared[has] / counts[has])
+    rotation, translation = _poses_to_camera(params)
+    residual, _, _ = observations.project(rotation, translation, structure)
+    error_sq = np.sum(residual ** 2, axis=1)
+    inlier = kept & (error_sq <= outlier_px ** 2)
+    counts = np.bincount(observations.frame[inlier], minlength=n_frames)
+    squared = np.bincount(observations.frame[inlier], error_sq[inlier], minlength=n_frames)
+    rms_px = np.where(counts > 0, np.sqrt(squared / np.maximum(counts, 1)), np.nan)
+    pairs = np.unique(observations.frame[inlier] * n_markers + observations.marker[inlier])
+    inlier_markers = np.bincount(pairs // n_markers, minlength=n_frames)
 
     ok = inlier_markers >= min_markers
     ok[0] = True
@@ -500,6 +505,7 @@ def bundle_adjust(
         )
     T_to_first = interpolate_transforms(_to_first(params), ok)
     T_to_first[0] = np.eye(4)
+    structure = structure.copy()
     structure[~usable] = np.nan
     return {
         "T_to_first": T_to_first,

@@ -18,9 +18,10 @@ REPOSITORY_EXPERIMENTS = Path(workflow.basedir) / "experiments"
 
 
 def demo_enabled():
-    if config["demo"] == "auto":
+    demo = str(config["demo"]).lower()  # --config demo=false arrives as a string
+    if demo == "auto":
         return EXPERIMENTS.resolve() == REPOSITORY_EXPERIMENTS.resolve()
-    return bool(config["demo"])
+    return demo == "true"
 
 
 DEMO_DIR = EXPERIMENTS / "demo"
@@ -66,10 +67,6 @@ for name, folder in SESSIONS.items():
             _problems.append(str(error))
 if _problems:
     raise WorkflowError("\n".join(_problems))
-
-
-wildcard_constraints:
-    session="[^/]+",
 
 
 def session_dir(wildcards):
@@ -139,9 +136,10 @@ def _imported_modules(name):
 
 
 def code(*modules):
-    """The package modules a rule runs, with what they import, as inputs:
-    Snakemake cannot see code imported from src/tremor otherwise, so an
-    edit there would not rerun the jobs it changes (and would rerun no others)."""
+    """Input function: the package modules a job runs, with all they import.
+
+    Snakemake cannot see code imported from src/tremor otherwise, so an edit
+    there would not rerun the jobs it changes (and should rerun no others)."""
     needed, todo = set(), list(modules)
     while todo:
         name = todo.pop()

@@ -1,7 +1,7 @@
 # Figures: per session (trajectory, motion compensation, triangulation, spectrum), per study, and the QA video.
 
 # Until config.yaml and its schema carry a `figures` section, these defaults apply.
-FIGURES = config.get("figures", {"marker_frame": None, "neighbours": 2, "min_freq_hz": 1.0, "qa_trail": 15})
+FIGURES = config.get("figures", {"marker_frame": None, "min_freq_hz": 1.0, "qa_trail": 15})
 
 
 def session_figure(name, caption):

@@ -15,7 +15,7 @@ properties:
     description: simulate the demo study (auto = only when experiments_dir is the repository's experiments/)
     oneOf:
       - type: boolean
-      - enum: [auto]
+      - enum: [auto, "true", "false"]
   demo_frames:
     type: integer
     minimum: 30
@@ -69,8 +69,8 @@ properties:
     type: object
     additionalProperties: false
     properties:
-      window: {type: integer, minimum: 2}
-      overlap: {type: integer, minimum: 0}
+      window: {type: integer, minimum: 1}
+      structure_frames: {type: integer, minimum: 2}
       loss: {enum: [linear, soft_l1, huber, cauchy, arctan]}
       f_scale_px: {type: number, exclusiveMinimum: 0}
       outlier_px: {type: number, exclusiveMinimum: 0}

@@ -23,7 +23,7 @@ plots.background_compensation_figure(snakemake.output.background, points["backgr
                                      title=f"{session}: microscope motion compensation")
 frame = params["marker_frame"]
 frame = plots.most_complete_frame(points["background"]) if frame is None else int(frame)
-plots.marker_distances_figure(snakemake.output.distances, points["background"][frame], neighbours=params["neighbours"],
+plots.marker_distances_figure(snakemake.output.distances, points["background"][frame],
                               true_markers=None if truth is None else truth["background_camera"][frame],
                               title=f"{session}: triangulated background markers, frame {frame}")
 plots.spectrum_figure(

@@ -1,0 +1,172 @@
+"""Motion compensation and instrument tracking end to end on one rendered session, against truth.
+
+Rendered session (second instrument in view) -> colour models -> blobs -> points3d -> bundle -> tool, with
+the true cameras so that calibration errors do not enter.
+"""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from scipy import signal
+from scipy.spatial.transform import Rotation
+
+from tremor import background, bundle, io, rigid, tool
+from tremor.calibration import StereoRig
+
+simulate = pytest.importorskip("tremor.simulate")
+detection = pytest.importorskip("tremor.detection")
+colour = pytest.importorskip("tremor.colour")
+
+N_FRAMES = 90
+SEED = 1
+FPS = 30.0
+
+TOOL_MODEL_FAILS = (
+    "tool.learn_tool_model: this session shows only 2-3 of the 4 dots at a time (they sit round the shaft), so the "
+    "model, seeded from one frame's dots, has 2 markers and track_tool, which needs 3 to acquire a pose, tracks no "
+    "frame (measured: 0 of 90); needs a model grown across frames")
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    out = tmp_path_factory.mktemp("motion")
+    session_dir, truth_path = simulate.simulate_session(out, "motion", seed=SEED, n_frames=N_FRAMES,
+                                                        second_instrument=True)
+    truth, _ = io.read_h5(truth_path)
+    rig = StereoRig.from_h5(truth_path)
+    models = colour.fit_marker_models(session_dir / "Color_Markers")
+    detections = detection.detect_video(session_dir / "left_video.avi", session_dir / "right_video.avi", models)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        points = background.locate_markers(rig, detections, truth["background_markers"].shape[0])
+        motion = bundle.compensate(rig, points["background"], points["background_px_left"],
+                                   points["background_px_right"], points["background_observed_left"],
+                                   points["background_observed_right"], session="motion")
+        T = motion["T_to_first"]
+        model = tool.learn_tool_model(points["tool_xyz"], points["tool_frame"], N_FRAMES,
+                                      marker_count=truth["tool_markers_body"].shape[0], T_to_first=T)
+        track = tool.track_tool(model, points["tool_xyz"], points["tool_frame"], N_FRAMES, T_to_first=T)
+        path = tool.trajectory(track, T, FPS)
+    return {"truth": truth, "points": points, "motion": motion, "model": model, "track": track, "path": path}
+
+
+def _working_area_errors(truth, T):
+    """Per frame: error (mm) of T at the holder's centre and rotation error (deg)."""
+    T_true = truth["T_to_first"]
+    centre = truth["background_markers"].mean(0)
+    in_frame = bundle.apply_per_frame(np.linalg.inv(T_true), np.tile(centre, (len(T), 1)))
+    position = np.linalg.norm(bundle.apply_per_frame(T, in_frame) - centre, axis=1)
+    relative = np.einsum("kji,kjl->kil", T_true[:, :3, :3], T[:, :3, :3])
+    return position, np.degrees(Rotation.from_matrix(relative).magnitude())
+
+
+def _stabilised_residual(truth, T):
+    """Per frame RMS distance, mm, of the true background markers carried into frame 0 by T to their truth."""
+    stabilised = bundle.apply_per_frame(T, truth["background_camera"])
+    return np.sqrt(np.mean(np.sum((stabilised - truth["background_markers"]) ** 2, axis=2), axis=1))
+
+
+def _band_rms(xyz, tracked, band_hz=(4.0, 12.0)):
+    """Per-axis RMS of the 4-12 Hz band over the tracked frames (mm)."""
+    b, a = signal.butter(4, np.asarray(band_hz) / (FPS / 2), "band")
+    filled = np.where(tracked[:, None], xyz - np.nanmean(xyz[tracked], 0), 0.0)
+    return np.sqrt(np.mean(signal.filtfilt(b, a, filled, axis=0)[tracked] ** 2, axis=0))
+
+
+def test_motion_compensation_at_the_working_area(session):
+    truth, motion = session["truth"], session["motion"]
+    good = ~motion["interpolated"]
+    position, _ = _working_area_errors(truth, motion["T_to_first"])
+    position0, _ = _working_area_errors(truth, motion["T_initial"])
+    print(f"\nT at the working area, median error: bundle {np.median(position[good]):.4f} mm, "
+          f"initial {np.median(position0[good]):.4f} mm")
+    assert good.mean() > 0.9
+    assert np.median(position[good]) <= 0.03
+    assert np.median(position[good]) < np.median(position0[good])
+
+
+def test_bundle_adjustment_beats_the_initial_transforms(session):
+    truth, motion = session["truth"], session["motion"]
+    good = ~motion["interpolated"]
+    _, angle = _working_area_errors(truth, motion["T_to_first"])
+    _, angle0 = _working_area_errors(truth, motion["T_initial"])
+    residual = _stabilised_residual(truth, motion["T_to_first"])
+    residual0 = _stabilised_residual(truth, motion["T_initial"])
+    print(f"\nrotation median: bundle {np.median(angle[good]):.4f} deg, initial {np.median(angle0[good]):.4f} deg; "
+          f"stabilised residual median: bundle {np.median(residual[good]):.4f} mm, initial "
+          f"{np.median(residual0[good]):.4f} mm")
+    assert np.median(angle[good]) < np.median(angle0[good])
+    assert np.median(residual[good]) < np.median(residual0[good])
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "detector: background blob centres 0.11-0.18 px from the truth blobs; measured 0.10-0.37 deg median on "
+    "rendered sessions (about 0.23 deg of it one common offset: frame 0's own detection noise sets the session's "
+    "axes). The same bundle on the truth blob centres gives 0.009-0.012 deg"))
+def test_rotation_error(session):
+    truth, motion = session["truth"], session["motion"]
+    good = ~motion["interpolated"]
+    _, angle = _working_area_errors(truth, motion["T_to_first"])
+    print(f"\nrotation error median {np.median(angle[good]):.4f} deg")
+    assert np.median(angle[good]) <= 0.05
+
+
+def test_stabilised_background_residual(session):
+    truth, motion = session["truth"], session["motion"]
+    good = ~motion["interpolated"]
+    residual = _stabilised_residual(truth, motion["T_to_first"])
+    print(f"\nstabilised residual (true markers) median {np.median(residual[good]):.4f} mm; own residual_mm "
+          f"(triangulated markers) median {np.nanmedian(motion['residual_mm'][good]):.4f} mm")
+    assert np.median(residual[good]) <= 0.03
+
+
+def _two_markers_visible(truth):
+    visible = (truth["tool_visible_left"] >= 0.5) & (truth["tool_visible_right"] >= 0.5)
+    return visible.sum(1) >= 2
+
+
+@pytest.mark.xfail(strict=True, reason=TOOL_MODEL_FAILS)
+def test_tracked_fraction(session):
+    needed = _two_markers_visible(session["truth"])
+    fraction = session["path"]["tracked"][needed].mean()
+    print(f"\ntracked {fraction:.3f} of {needed.sum()} frames with >= 2 tool markers visible; model has "
+          f"{len(session['model'])} markers")
+    assert fraction >= 0.95
+
+
+@pytest.mark.xfail(strict=True, reason=TOOL_MODEL_FAILS)
+def test_trajectory_against_the_true_centroid(session):
+    truth, path = session["truth"], session["path"]
+    tracked = path["tracked"]
+    assert tracked.sum() >= 10, f"only {tracked.sum()} frames tracked"
+    xyz, true = path["xyz"][tracked], truth["tool_centroid"][tracked]
+    unaligned = np.sqrt(np.mean(np.sum((xyz - true) ** 2, axis=1)))
+    alignment = rigid.fit_rigid(xyz, true)
+    aligned = np.sqrt(np.mean(np.sum((rigid.apply(alignment, xyz) - true) ** 2, axis=1)))
+    print(f"\ntrajectory RMSE: unaligned {unaligned:.4f} mm, after one rigid alignment {aligned:.4f} mm")
+    assert aligned <= 0.05
+
+
+@pytest.mark.xfail(strict=True, reason=TOOL_MODEL_FAILS)
+def test_tremor_band_is_recovered(session):
+    truth, path = session["truth"], session["path"]
+    tracked = path["tracked"]
+    assert tracked.sum() >= 60, f"only {tracked.sum()} frames tracked"
+    measured = np.linalg.norm(_band_rms(path["xyz"], tracked))
+    true = np.linalg.norm(_band_rms(truth["tool_centroid"], tracked))
+    print(f"\n4-12 Hz band RMS: measured {measured:.4f} mm, truth {true:.4f} mm")
+    assert abs(measured - true) <= 0.1 * true
+
+
+@pytest.mark.xfail(strict=True, reason=TOOL_MODEL_FAILS)
+def test_second_instrument_does_not_pull_the_fit(session):
+    truth, points, track = session["truth"], session["points"], session["track"]
+    xyz, frame = tool._check_points(points["tool_xyz"], points["tool_frame"], N_FRAMES)
+    matched = track["marker_index"] >= 0
+    assert matched.sum() >= 20, f"only {matched.sum()} points matched to the model"
+    own = np.linalg.norm(truth["tool_markers_camera"][frame[matched]] - xyz[matched][:, None], axis=2).min(1)
+    print(f"\nmatched points: {matched.sum()}, largest distance to a true marker of the first instrument "
+          f"{own.max():.3f} mm")
+    assert own.max() <= 0.5
