@@ -6,9 +6,22 @@
 # Each stage is one rule file; session discovery and input functions live in
 # workflow/rules/common.smk. The algorithms live in the tremor package.
 
+import os
+from pathlib import Path
+
 from snakemake.utils import min_version
 
 min_version("9.0")
+
+# The between-workflow cache of the expensive per-session steps (rules with
+# `cache:`, enabled by profiles/default). A lab shares one by pointing
+# SNAKEMAKE_OUTPUT_CACHE at a common folder.
+os.environ.setdefault(
+    "SNAKEMAKE_OUTPUT_CACHE",
+    str(Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "tremor" / "snakemake"),
+)
+if "://" not in os.environ["SNAKEMAKE_OUTPUT_CACHE"]:
+    Path(os.environ["SNAKEMAKE_OUTPUT_CACHE"]).mkdir(parents=True, exist_ok=True)
 
 
 configfile: "config/config.yaml"

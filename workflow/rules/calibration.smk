@@ -15,5 +15,6 @@ rule calibration:
     log:
         log("calibration"),
     threads: 1
+    cache: "omit-software"
     script:
         "../scripts/calibration.py"

@@ -15,6 +15,7 @@ def session_figure(name, caption):
 
 rule session_figures:
     input:
+        code=code("plots", "spectrum"),
         trajectory=result("trajectory.h5"),
         spectrum=result("spectrum.h5"),
         points3d=result("points3d.h5"),
@@ -37,6 +38,7 @@ rule session_figures:
 
 rule study_figures:
     input:
+        code=code("plots", "study"),
         summaries=per_session("summary.json"),
         spectra=per_session("spectrum.h5"),
         comparison=str(RESULTS / "study" / "comparison.json"),
@@ -64,6 +66,7 @@ rule study_figures:
 
 rule qa_video:
     input:
+        code=code("plots", "background", "calibration"),
         left_video=session_file("left_video.avi"),
         detections=result("detections.h5"),
         points3d=result("points3d.h5"),

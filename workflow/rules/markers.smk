@@ -13,6 +13,7 @@ rule colour_models:
     log:
         log("colour_models"),
     threads: 1
+    cache: "omit-software"
     script:
         "../scripts/colour_models.py"
 
@@ -52,6 +53,7 @@ rule detections:
     log:
         log("detections"),
     threads: 1
+    cache: "omit-software"
     script:
         "../scripts/detections.py"
 
@@ -71,5 +73,6 @@ rule points3d:
     log:
         log("points3d"),
     threads: 1
+    cache: "omit-software"
     script:
         "../scripts/points3d.py"

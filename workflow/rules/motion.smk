@@ -13,6 +13,7 @@ rule transforms:
     log:
         log("transforms"),
     threads: 1
+    cache: "omit-software"
     script:
         "../scripts/transforms.py"
 
@@ -32,5 +33,6 @@ rule trajectory:
     log:
         log("trajectory"),
     threads: 1
+    cache: "omit-software"
     script:
         "../scripts/trajectory.py"

@@ -8,6 +8,7 @@ SESSION_FIGURES = ("colour_models", "trajectory", "tremor_free", "background_com
 
 rule report_tables:
     input:
+        code=code("report", "study"),
         summaries=per_session("summary.json"),
         comparison=str(RESULTS / "study" / "comparison.json"),
     output:
