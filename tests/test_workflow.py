@@ -1,6 +1,7 @@
 """The workflow end to end on a short demo study, in a scratch copy of the repository."""
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -23,7 +24,9 @@ def _workflow_copy(tmp_path: Path) -> Path:
 
 
 def _run(work: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([*SNAKEMAKE, *args], cwd=work, capture_output=True, text=True, timeout=1200)
+    # A cache of the test's own, so that no test reads or fills the user's.
+    env = {**os.environ, "SNAKEMAKE_OUTPUT_CACHE": str(work / "output_cache")}
+    return subprocess.run([*SNAKEMAKE, *args], cwd=work, env=env, capture_output=True, text=True, timeout=1200)
 
 
 @pytest.fixture(scope="module")
