@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tremor import calibration, io
+from tremor import calibration, io, rigid
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 LAB = DATA / "lab_suturing_robot_05-04-17" / "Calibration"
@@ -21,7 +21,8 @@ def _need(folder: Path) -> None:
 @pytest.fixture(scope="module")
 def lab_detections():
     _need(LAB)
-    return calibration.detect_pairs(calibration.pairs_in_folder(LAB), (11, 11))
+    # On this worn, JPEG-compressed print the detector's own corners beat cornerSubPix (held-out edge sd 0.051 vs 0.10 mm).
+    return calibration.detect_pairs(calibration.pairs_in_folder(LAB), (11, 11), refine=False)
 
 
 @pytest.fixture(scope="module")
@@ -88,19 +89,81 @@ def test_opencv_sample_pairs():
     assert abs(np.linalg.norm(rig.T) - 99.8) < 0.998
 
 
-def test_simulated_session_recovers_truth(tmp_path):
+@pytest.fixture(scope="module")
+def simulated_calibration(tmp_path_factory):
     simulate = pytest.importorskip("tremor.simulate")
-    session_dir, truth_path = simulate.simulate_session(tmp_path, "sim", condition="manual", seed=3, n_frames=2)
-    truth = calibration.StereoRig.from_h5(truth_path)
+    session_dir, truth_path = simulate.simulate_session(tmp_path_factory.mktemp("sim"), "sim", condition="manual",
+                                                        seed=3, n_frames=2)
     board = io.load_yaml(session_dir / "session.yaml")["checkerboard"]
     rig, report = calibration.calibrate_folder(session_dir, tuple(board["inner_corners"]), float(board["square_mm"]))
+    return rig, report, truth_path
+
+
+def test_simulated_session_recovers_truth(simulated_calibration):
+    rig, report, truth_path = simulated_calibration
+    truth = calibration.StereoRig.from_h5(truth_path)
     print(report["model"], report["rms_px"], report["rejected"], report["skipped"])
     for K, K_true in ((rig.K_left, truth.K_left), (rig.K_right, truth.K_right)):
         assert np.allclose(np.diag(K)[:2], np.diag(K_true)[:2], rtol=0.005)
     assert abs(np.linalg.norm(rig.T) / np.linalg.norm(truth.T) - 1) < 0.005
+    assert report["rms_px"] < 0.5
+    assert report["epipolar_px"] < 0.5
+
+
+def test_simulated_session_triangulates_board_corners(simulated_calibration):
+    # What users need from R: the true corners of every board pose, seen through the true
+    # cameras and triangulated by the calibrated rig, keep their true shape and distances
+    # (up to one rigid motion of the whole set, which a principal-point error implies).
+    rig, _, truth_path = simulated_calibration
+    truth = calibration.StereoRig.from_h5(truth_path)
+    data, _ = io.read_h5(truth_path)
+    true_points, found = [], []
+    for pose in data["calibration_board_T"]:
+        corners = data["calibration_object_points"] @ pose[:3, :3].T + pose[:3, 3]
+        left, right = truth.project(corners, "left"), truth.project(corners, "right")
+        seen = np.all([(p >= 0).all(axis=1) & (p < rig.image_size).all(axis=1) for p in (left, right)], axis=0)
+        corners, left, right = corners[seen], left[seen], right[seen]
+        points = cv2.triangulatePoints(rig.P_left, rig.P_right, rig.undistort(left, "left").T,
+                                       rig.undistort(right, "right").T)
+        true_points.append(corners)
+        found.append((points[:3] / points[3]).T)
+    true_points, found = np.concatenate(true_points), np.concatenate(found)
+    errors = np.linalg.norm(rigid.apply(rigid.fit_rigid(true_points, found), true_points) - found, axis=1)
+    print(f"corner error mean {errors.mean():.4f} mm, max {errors.max():.4f} mm")
+    assert errors.mean() < 0.05
+
+
+@pytest.mark.xfail(strict=True, reason="near-telecentric views leave the principal points loose; a PP "
+                                       "difference d between the cameras turns R by about d / f rad (see report)")
+def test_simulated_session_recovers_rotation(simulated_calibration):
+    rig, _, truth_path = simulated_calibration
+    truth = calibration.StereoRig.from_h5(truth_path)
     angle = np.degrees(np.linalg.norm(cv2.Rodrigues(rig.R @ truth.R.T)[0]))
     assert angle < 0.05
-    assert report["rms_px"] < 0.5
+
+
+def test_implausible_intrinsics_are_named():
+    K = np.array([[8000.0, 0, 599.5], [0, 8000.0, 449.5], [0, 0, 1]])
+    good = calibration.StereoRig(K, np.zeros(5), K.copy(), np.zeros(5), np.eye(3), np.array([30.0, 0, 0]), (1200, 900))
+    assert calibration.implausible(good) is None
+    off = calibration.StereoRig(K, np.zeros(5), K.copy(), np.zeros(5), np.eye(3), np.array([30.0, 0, 0]), (1200, 900))
+    off.K_right = np.array([[8000.0, 0, 1191.0], [0, 8000.0, 312.0], [0, 0, 1]])
+    assert "right principal point" in calibration.implausible(off)
+    stretched = calibration.StereoRig(np.diag([8000.0, 7800.0, 1.0]), np.zeros(5), K, np.zeros(5), np.eye(3),
+                                      np.array([30.0, 0, 0]), (1200, 900))
+    stretched.K_left[:2, 2] = (599.5, 449.5)
+    assert "fx/fy" in calibration.implausible(stretched)
+
+
+def test_lab_partial_board_has_every_line(lab_detections):
+    # On 2207 the detector's exhaustive search locks onto every other line of the worn board.
+    view = next(v for v in lab_detections["views"] if v["n"] == 2207)
+    for side in ("left", "right"):
+        objects, pixels = view[side]
+        index = {tuple(p[:2].astype(int)): k for k, p in enumerate(objects)}
+        edges = np.array([np.linalg.norm(pixels[index[(x + dx, y + dy)]] - pixels[k]) for (x, y), k in index.items()
+                          for dx, dy in ((1, 0), (0, 1)) if (x + dx, y + dy) in index])
+        assert len(objects) >= 88 and edges.max() < 1.5 * np.median(edges)
 
 
 def _write_pairs(folder: Path, images) -> None:

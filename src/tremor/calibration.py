@@ -96,15 +96,28 @@ class StereoRig:
 
 
 # Candidate camera models, simplest first. A stereo microscope is nearly
-# telecentric: focal length trades against depth, so every freed coefficient
-# must earn its place on held-out views.
+# telecentric: focal length trades against depth and a principal point (PP)
+# shift against a camera rotation, so every freed coefficient must earn its
+# place on held-out views, and "_centre" models hold the PP at the image
+# centre. Tangential and tilted-sensor terms stand for the channels looking
+# off-axis through the common main objective.
+_FIXED_ASPECT = cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_FIX_K3
+_CENTRE = cv2.CALIB_FIX_PRINCIPAL_POINT
 CAMERA_MODELS: dict[str, int] = {
-    "k1": cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3,
-    "k1k2": cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K3,
-    "k1k2_tangential": cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_FIX_K3,
+    "k1_centre": _FIXED_ASPECT | _CENTRE | cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K2,
+    "k1": _FIXED_ASPECT | cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K2,
+    "k1_tangential_centre": _FIXED_ASPECT | _CENTRE | cv2.CALIB_FIX_K2,
+    "k1_tangential": _FIXED_ASPECT | cv2.CALIB_FIX_K2,
+    "k1k2": _FIXED_ASPECT | cv2.CALIB_ZERO_TANGENT_DIST,
+    "k1k2_tangential": _FIXED_ASPECT,
+    "k1_tangential_tilted_centre": _FIXED_ASPECT | _CENTRE | cv2.CALIB_FIX_K2 | cv2.CALIB_TILTED_MODEL,
     "k1k2k3_tangential": cv2.CALIB_FIX_ASPECT_RATIO,
     "free_aspect": 0,
 }
+# Candidates tried by default; the last two of CAMERA_MODELS over-fit a microscope.
+DEFAULT_MODELS = ("k1_centre", "k1", "k1_tangential_centre", "k1_tangential", "k1_tangential_tilted_centre")
+# The rough rig for numbering, pair and corner rejection: physical, and fast (the PP is not searched).
+_ROUGH = "k1_tangential_centre"
 
 _DETECT_FLAGS = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_LARGER
 _CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-9)
@@ -126,6 +139,7 @@ def find_board(
     partial: bool = True,
     refine: bool = True,
     grid_tolerance: float = 0.35,
+    checker_min: float = 0.6,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """Find a checkerboard, or a part of it grown from a small seed.
 
@@ -144,6 +158,11 @@ def find_board(
     grid_tolerance : float
         A grid is accepted when a homography fits every corner within this
         fraction of a square (the exhaustive search can skip a column).
+    checker_min : float
+        A grid is accepted when the squares between its corners alternate
+        dark and light this clearly (1 = perfectly, see :func:`_checker_score`);
+        on a worn print the exhaustive search can lock onto every other line
+        of the board, and those lines are then filled in.
 
     Returns
     -------
@@ -166,20 +185,72 @@ def find_board(
         attempts += [(seed, _DETECT_FLAGS | cv2.CALIB_CB_EXHAUSTIVE) for seed in ((4, 4), (5, 4), (4, 5))]
     for seed, flags in attempts:
         found, corners, meta = cv2.findChessboardCornersSBWithMeta(image_grey, seed, flags)
-        if found and _is_grid(corners.reshape(meta.shape + (2,)), grid_tolerance):
+        if not found:
+            continue
+        grid = corners.reshape(meta.shape + (2,)).astype(np.float32)
+        if _checker_score(image_grey, grid) < checker_min:
+            grid = _insert_skipped_lines(image_grey, grid, checker_min)
+        if grid is not None and _is_grid(grid, grid_tolerance):
             break
     else:
         return None
-    rows, cols = meta.shape
-    corners = corners.reshape(-1, 1, 2).astype(np.float32)
+    rows, cols = grid.shape[:2]
+    corners = grid.reshape(-1, 1, 2)
     if refine:
-        spacing = np.median(np.linalg.norm(np.diff(corners.reshape(rows, cols, 2), axis=1), axis=2))
-        # A window well inside one square, so that the neighbouring corners stay out of it.
-        half = int(np.clip(0.3 * spacing, 2, 11))
-        corners = cv2.cornerSubPix(image_grey, corners, (half, half), (-1, -1), _CRITERIA)
+        corners = cv2.cornerSubPix(image_grey, corners, (_subpix_half(grid),) * 2, (-1, -1), _CRITERIA)
     grid_rows, grid_cols = np.mgrid[0:rows, 0:cols]
     object_points = np.column_stack([grid_cols.ravel(), grid_rows.ravel(), np.zeros(rows * cols)]).astype(float)
     return object_points, corners.reshape(-1, 2)
+
+
+def _spacing(grid: np.ndarray) -> float:
+    """Median distance (px) of neighbouring (rows, cols, 2) corners along the denser axis."""
+    return float(min(np.median(np.linalg.norm(np.diff(grid, axis=axis), axis=2)) for axis in (0, 1)
+                     if grid.shape[axis] > 1))
+
+
+def _subpix_half(grid: np.ndarray) -> int:
+    """cornerSubPix half-window for (rows, cols, 2) corners: well inside one square, so the neighbours stay out."""
+    return int(np.clip(0.3 * _spacing(grid), 2, 11))
+
+
+def _checker_score(image_grey: np.ndarray, grid: np.ndarray) -> float:
+    """How clearly the cells between (rows, cols, 2) corners alternate dark and light, 0 to 1.
+
+    A grid that skips every other line puts its cell centres on the edges
+    between squares, where the image is neither dark nor light: near 0.
+    """
+    grid = grid.astype(np.float64)
+    centres = ((grid[:-1, :-1] + grid[1:, :-1] + grid[:-1, 1:] + grid[1:, 1:]) / 4).astype(np.float32)
+    box = 2 * max(1, int(0.15 * _spacing(grid))) + 1
+    means = cv2.remap(cv2.blur(image_grey, (box, box)).astype(np.float32), centres[..., 0], centres[..., 1],
+                      cv2.INTER_LINEAR)
+    deviation = means - np.median(means)
+    parity = (-1.0) ** np.add.outer(np.arange(means.shape[0]), np.arange(means.shape[1]))
+    total = np.abs(deviation).sum()
+    return float(abs((deviation * parity).sum()) / total) if total > 0 else 0.0
+
+
+def _insert_skipped_lines(image_grey: np.ndarray, grid: np.ndarray, checker_min: float) -> np.ndarray | None:
+    """(rows, cols, 2) corners with the lines skipped along one axis put back, or None.
+
+    OpenCV has no way to ask the detector for every line, so the midpoints of
+    neighbouring corners are refined with ``cornerSubPix``; the result must
+    pass the checker test that the input failed.
+    """
+    for axis in (0, 1):
+        along = np.moveaxis(grid, axis, 0)
+        if len(along) < 2:
+            continue
+        dense = np.empty((2 * len(along) - 1,) + along.shape[1:], np.float32)
+        dense[0::2] = along
+        middle = ((along[:-1] + along[1:]) / 2).reshape(-1, 1, 2).astype(np.float32)
+        half = _subpix_half(grid)
+        dense[1::2] = cv2.cornerSubPix(image_grey, middle, (half, half), (-1, -1), _CRITERIA).reshape(along[1:].shape)
+        dense = np.moveaxis(dense, 0, axis)
+        if _checker_score(image_grey, dense) >= checker_min:
+            return np.ascontiguousarray(dense)
+    return None
 
 
 def _is_grid(corners: np.ndarray, tolerance: float) -> bool:
@@ -239,8 +310,8 @@ def detect_pairs(
     Returns
     -------
     dict
-        ``views``: list of ``{"n", "left", "right"}`` with ``(object_points,
-        image_points)`` per side (board units); ``skipped``: list of ``{"n",
+        ``views``: list of ``{"n", "left", "right", "partial"}`` with
+        ``(object_points, image_points)`` per side (board units); ``skipped``: list of ``{"n",
         "reason"}``; ``image_size``: (w, h); ``inner_corners``.
 
     Raises
@@ -271,7 +342,8 @@ def detect_pairs(
         if missing:
             skipped.append({"n": n, "reason": f"board not found in the {' and '.join(missing)} image"})
         else:
-            views.append({"n": n, **found})
+            whole = all(len(f[0]) == inner_corners[0] * inner_corners[1] for f in found.values())
+            views.append({"n": n, **found, "partial": not whole})
     _check_board_size(shapes, inner_corners, len(pairs), pairs)
     return {"views": views, "skipped": skipped, "image_size": image_size, "inner_corners": inner_corners}
 
@@ -391,7 +463,7 @@ def match_numbering(views: list[dict], cameras: dict, inner_corners: tuple[int, 
         return numbering
     seen = [i for i, xy in enumerate(numbering) if xy is not None]
     rig = _calibrate(_stereo_sets([views[i] for i in seen], [numbering[i] for i in seen], square_mm),
-                     image_size, CAMERA_MODELS["k1k2"])[0]
+                     image_size, CAMERA_MODELS[_ROUGH])[0]
     for i in partial:
         view = views[i]
         left_index = {tuple(p): k for k, p in enumerate(view["left"][0][:, :2].astype(int))}
@@ -424,7 +496,7 @@ def _stereo_sets(views, numbering, square_mm):
                   if key in left_index]
         li, ri = (np.array(c, dtype=int) for c in zip(*common)) if common else (np.zeros(0, int),) * 2
         sets.append({
-            "n": view["n"], "partial": len(left_obj) != len(right_obj) or len(common) != len(left_obj),
+            "n": view["n"], "partial": view.get("partial", False) or len(common) != len(left_obj),
             "left": (left_obj.astype(np.float32), left_px.astype(np.float32)),
             "right": (right_obj.astype(np.float32), right_px.astype(np.float32)),
             "common": (left_obj[li].astype(np.float32), left_px[li].astype(np.float32), right_px[ri].astype(np.float32)),
@@ -513,7 +585,7 @@ def epipolar_px(rig: StereoRig, sets) -> float:
 
 def _drop_outlier_corners(sets, image_size, factor) -> int:
     """Drop, in place, common corners whose stereo residual exceeds ``factor`` times the RMS."""
-    rig, rms, _, poses = _calibrate(sets, image_size, CAMERA_MODELS["k1k2"], poses=True)
+    rig, rms, _, poses = _calibrate(sets, image_size, CAMERA_MODELS[_ROUGH], poses=True)
     dropped = 0
     for s, (rvec, tvec) in zip(sets, poses):
         objects, left_px, right_px = s["common"]
@@ -527,11 +599,46 @@ def _drop_outlier_corners(sets, image_size, factor) -> int:
     return dropped
 
 
-def _select_model(sets, image_size, models, folds, min_gain):
-    """Stepwise: free more coefficients only where the held-out error drops by ``min_gain``."""
+def implausible(rig: StereoRig, *, max_pp_offset: float = 0.15, max_aspect: float = 0.01,
+                max_distortion: float = 5.0) -> str | None:
+    """Why a calibration is not a model of a microscope, or None when it is plausible.
+
+    Parameters
+    ----------
+    rig : StereoRig
+    max_pp_offset : float
+        Largest distance of a principal point from the image centre, as a
+        fraction of the image width (x) and height (y).
+    max_aspect : float
+        Largest relative difference of fx and fy.
+    max_distortion : float
+        Largest magnitude of any distortion coefficient.
+    """
+    size = np.asarray(rig.image_size, float)
+    for side, K, dist in (("left", rig.K_left, rig.dist_left), ("right", rig.K_right, rig.dist_right)):
+        offset = np.abs(K[:2, 2] - (size - 1) / 2) / size
+        if np.any(offset > max_pp_offset):
+            return f"{side} principal point ({K[0, 2]:.0f}, {K[1, 2]:.0f}) px is off the central region"
+        if abs(K[0, 0] / K[1, 1] - 1) > max_aspect:
+            return f"{side} fx/fy = {K[0, 0] / K[1, 1]:.3f}"
+        if np.max(np.abs(dist)) > max_distortion:
+            return f"{side} distortion coefficient {np.ravel(dist)[np.abs(dist).argmax()]:.3g}"
+    return None
+
+
+def _select_model(sets, image_size, models, folds, min_gain, plausibility):
+    """Stepwise over the plausible models: a later one must cut the held-out error by ``min_gain``.
+
+    Returns the chosen name, the held-out RMS px per model tried and the
+    reason each implausible model was set aside.
+    """
     fold_of = np.arange(len(sets)) % min(folds, len(sets))
-    scores, chosen = {}, None
+    scores, set_aside, chosen = {}, {}, None
     for name in models:
+        reason = implausible(_calibrate(sets, image_size, CAMERA_MODELS[name])[0], **plausibility)
+        if reason:
+            set_aside[name] = reason
+            continue
         errors = []
         for fold in np.unique(fold_of):
             train = [s for s, f in zip(sets, fold_of) if f != fold]
@@ -540,7 +647,10 @@ def _select_model(sets, image_size, models, folds, min_gain):
         scores[name] = float(np.sqrt(np.mean(np.square(errors))))
         if chosen is None or scores[name] < scores[chosen] * (1 - min_gain):
             chosen = name
-    return chosen, scores
+    if chosen is None:
+        raise io.InputError("no candidate camera model is physically plausible: "
+                            + "; ".join(f"{name}: {why}" for name, why in set_aside.items()))
+    return chosen, scores, set_aside
 
 
 def calibrate_detections(
@@ -548,13 +658,16 @@ def calibrate_detections(
     square_mm: float,
     *,
     source: str = "calibration images",
-    models: tuple[str, ...] = tuple(CAMERA_MODELS),
+    models: tuple[str, ...] = DEFAULT_MODELS,
     model: str | None = None,
     folds: int = 3,
     min_gain: float = 0.03,
     reject_factor: float = 4.0,
     reject_min_px: float = 0.5,
     corner_factor: float = 3.0,
+    max_pp_offset: float = 0.15,
+    max_aspect: float = 0.01,
+    max_distortion: float = 5.0,
 ) -> tuple[StereoRig, dict]:
     """Calibrate the stereo rig from boards found by :func:`detect_pairs`.
 
@@ -580,6 +693,9 @@ def calibrate_detections(
     corner_factor : float
         A corner whose residual exceeds this times the RMS is dropped (a
         worn print misplaces single corners).
+    max_pp_offset, max_aspect, max_distortion : float
+        A candidate model outside these bounds is set aside (see
+        :func:`implausible`) before the held-out comparison.
 
     Returns
     -------
@@ -589,12 +705,12 @@ def calibrate_detections(
         ``pairs_used`` (list of n), ``partial`` (n of pairs with partial
         boards), ``skipped``, ``rejected`` (``{"n", "reason"}``), ``model``,
         ``model_flags``, ``held_out_px`` (per candidate model),
-        ``image_size``.
+        ``implausible`` (model: reason), ``image_size``.
 
     Raises
     ------
     InputError
-        Fewer than 3 usable pairs.
+        Fewer than 3 usable pairs, or no plausible candidate model.
     """
     views, skipped, image_size = detections["views"], list(detections["skipped"]), detections["image_size"]
 
@@ -605,7 +721,7 @@ def calibrate_detections(
 
     enough(len(views))
     cameras = {side: _mono([{side: (v[side][0].astype(np.float32), v[side][1])} for v in views], side, image_size,
-                           CAMERA_MODELS["k1"]) for side in ("left", "right")}
+                           CAMERA_MODELS[_ROUGH]) for side in ("left", "right")}
     numbering = match_numbering(views, cameras, detections["inner_corners"], square_mm, image_size=image_size)
     for view, right_xy in zip(views, numbering):
         if right_xy is None:
@@ -617,7 +733,7 @@ def calibrate_detections(
     enough(len(sets))
     rejected = []
     while True:
-        _, _, per_view = _calibrate(sets, image_size, CAMERA_MODELS["k1"])
+        _, _, per_view = _calibrate(sets, image_size, CAMERA_MODELS[_ROUGH])
         error = per_view.max(axis=1)
         limit = max(reject_factor * np.median(error), reject_min_px)
         worst = int(error.argmax())
@@ -627,10 +743,11 @@ def calibrate_detections(
                                                           f"{reject_factor:g} x the median pair's {np.median(error):.2f} px"})
         sets.pop(worst)
     dropped = _drop_outlier_corners(sets, image_size, corner_factor)
+    plausibility = {"max_pp_offset": max_pp_offset, "max_aspect": max_aspect, "max_distortion": max_distortion}
     if model is None:
-        model, scores = _select_model(sets, image_size, models, folds, min_gain)
+        model, scores, set_aside = _select_model(sets, image_size, models, folds, min_gain, plausibility)
     else:
-        scores = {}
+        scores, set_aside = {}, {}
     rig, rms, per_view = _calibrate(sets, image_size, CAMERA_MODELS[model])
     counts = np.array([len(s["common"][0]) for s in sets])
     side_rms = np.sqrt((per_view ** 2 * counts[:, None]).sum(axis=0) / counts.sum())
@@ -640,7 +757,7 @@ def calibrate_detections(
         "pairs_used": [s["n"] for s in sets], "partial": [s["n"] for s in sets if s["partial"]],
         "skipped": skipped, "rejected": rejected, "corners_dropped": dropped,
         "model": model, "model_flags": CAMERA_MODELS[model], "held_out_px": scores,
-        "image_size": tuple(image_size), "inner_corners": tuple(detections["inner_corners"]), "square_mm": square_mm,
+        "implausible": set_aside, "image_size": tuple(image_size), "inner_corners": tuple(detections["inner_corners"]), "square_mm": square_mm,
     }
     return rig, report
 
