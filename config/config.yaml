@@ -23,7 +23,12 @@ demo_sessions:
 session_defaults: {}
 
 # Stage parameters. Each rule receives only its own section.
-calibration: {}
+calibration:
+  partial: true                   # use boards only partly in view (cut by the image edge, worn print)
+  refine: true                    # cornerSubPix on the corners; false keeps the detector's own (better on worn prints)
+  corner_factor: 3.0              # a corner further than this x RMS from the fit is dropped
+  reject_factor: 4.0              # a view whose error exceeds this x the median view's is rejected (and reported)
+  max_pp_offset: 0.15             # a principal point further from the image centre (fraction of size) is implausible
 
 colour:
   background_n_components: null   # mixture components of the blue model; null: chosen by BIC

@@ -768,6 +768,7 @@ def calibrate_folder(
     square_mm: float,
     *,
     partial: bool = True,
+    refine: bool = True,
     **params,
 ) -> tuple[StereoRig, dict]:
     """Calibrate the stereo rig from a folder of checkerboard pairs.
@@ -783,6 +784,9 @@ def calibrate_folder(
         Edge of one square, mm.
     partial : bool
         Accept partial boards.
+    refine : bool
+        Refine corners with ``cornerSubPix`` (see :func:`find_board`); on
+        worn, JPEG-compressed prints the detector's own corners can be better.
     **params
         Passed to :func:`calibrate_detections`.
 
@@ -792,7 +796,7 @@ def calibrate_folder(
     report : dict
         See :func:`calibrate_detections`.
     """
-    detections = detect_pairs(pairs_in_folder(folder), inner_corners, partial=partial)
+    detections = detect_pairs(pairs_in_folder(folder), inner_corners, partial=partial, refine=refine)
     return calibrate_detections(detections, square_mm, source=str(folder), **params)
 
 

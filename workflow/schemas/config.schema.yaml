@@ -35,6 +35,13 @@ properties:
     description: study-wide defaults for session.yaml keys; a session's own file wins
   calibration:
     type: object
+    additionalProperties: false
+    properties:
+      partial: {type: boolean}
+      refine: {type: boolean}
+      corner_factor: {type: number, exclusiveMinimum: 1}
+      reject_factor: {type: number, exclusiveMinimum: 1}
+      max_pp_offset: {type: number, exclusiveMinimum: 0, maximum: 0.5}
   colour:
     type: object
     additionalProperties: false
