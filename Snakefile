@@ -24,6 +24,10 @@ if "://" not in os.environ["SNAKEMAKE_OUTPUT_CACHE"]:
     Path(os.environ["SNAKEMAKE_OUTPUT_CACHE"]).mkdir(parents=True, exist_ok=True)
 
 
+envvars:
+    "SNAKEMAKE_OUTPUT_CACHE",
+
+
 configfile: "config/config.yaml"
 
 
@@ -42,6 +46,8 @@ include: "workflow/rules/markers.smk"
 include: "workflow/rules/motion.smk"
 include: "workflow/rules/spectrum.smk"
 include: "workflow/rules/study.smk"
+include: "workflow/rules/figures.smk"
+include: "workflow/rules/report.smk"
 
 
 rule all:

@@ -69,3 +69,8 @@ spectrum:
   band_hz: [4.0, 12.0]            # tremor band; 4-12 Hz is physiological tremor, clear of 15 Hz Nyquist at 30 fps
   voluntary_cutoff_hz: 2.0        # motion below this is intentional and removed
   max_gap_s: 0.1                  # gaps up to this long are interpolated; longer ones split segments
+
+figures:
+  marker_frame: null              # frame of the marker-distance figure; null: the first with the most markers placed
+  min_freq_hz: 1.0                # lower edge of the study spectra figure, Hz
+  qa_trail: 15                    # past frames of the instrument path drawn in the QA video

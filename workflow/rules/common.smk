@@ -103,11 +103,33 @@ def per_session(name):
     return [str(RESULTS / session / name) for session in SESSIONS]
 
 
+SESSION_FIGURES = ("colour_models", "trajectory", "tremor_free", "background_compensation", "marker_distances", "spectrum")
+REPORT = str(RESULTS / "study" / "report.html")
+
+
+
+def session_figure(name):
+    """A per-session figure, shown in the report under its session."""
+    return report(
+        result(f"figures/{name}.png"),
+        caption=f"../report/{name}.rst",
+        category="Sessions",
+        subcategory="{session}",
+    )
+
+
+def report_items():
+    """Everything the report shows: the study's other targets and every figure and table marked report()."""
+    items = [target for target in study_targets() if target != REPORT]
+    items += [figure for name in SESSION_FIGURES for figure in per_session(f"figures/{name}.png")]
+    items += [str(RESULTS / "study" / name) for name in
+              ("figures/spectra.png", "figures/measures.png", "tremor_summary.html", "measured_vs_true.html")]
+    return list(dict.fromkeys(items))
+
+
 def study_targets():
-    return [
-        str(RESULTS / "study" / "tremor_summary.tsv"),
-        *per_session("figures/colour_models.png"),
-    ]
+    """The default target: the study table and the report (which pulls in every figure)."""
+    return [str(RESULTS / "study" / "tremor_summary.tsv"), REPORT]
 
 
 def truth_file(wildcards):

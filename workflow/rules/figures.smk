@@ -1,16 +1,6 @@
 # Figures: per session (trajectory, motion compensation, triangulation, spectrum), per study, and the QA video.
 
-# Until config.yaml and its schema carry a `figures` section, these defaults apply.
-FIGURES = config.get("figures", {"marker_frame": None, "min_freq_hz": 1.0, "qa_trail": 15})
-
-
-def session_figure(name, caption):
-    return report(
-        result(f"figures/{name}.png"),
-        caption=f"../report/{caption}.rst",
-        category="Sessions",
-        subcategory="{session}",
-    )
+FIGURES = config["figures"]
 
 
 rule session_figures:
@@ -22,11 +12,11 @@ rule session_figures:
         transforms=result("transforms.h5"),
         truth=truth_file,
     output:
-        trajectory=session_figure("trajectory", "trajectory"),
-        tremor_free=session_figure("tremor_free", "tremor_free"),
-        background=session_figure("background_compensation", "background_compensation"),
-        distances=session_figure("marker_distances", "marker_distances"),
-        spectrum=session_figure("spectrum", "spectrum"),
+        trajectory=session_figure("trajectory"),
+        tremor_free=session_figure("tremor_free"),
+        background=session_figure("background_compensation"),
+        distances=session_figure("marker_distances"),
+        spectrum=session_figure("spectrum"),
     params:
         figures=FIGURES,
     log:

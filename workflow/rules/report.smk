@@ -3,9 +3,6 @@
 report: "../report/workflow.rst"
 
 
-SESSION_FIGURES = ("colour_models", "trajectory", "tremor_free", "background_compensation", "marker_distances", "spectrum")
-
-
 rule report_tables:
     input:
         code=code("report", "study"),
@@ -31,15 +28,13 @@ rule report_tables:
         "../scripts/report_tables.py"
 
 
-rule report:
+# The report's own process takes report_items() as its targets, so every job that made
+# them is in its DAG, this rule is not, and their report() outputs are all shown.
+rule study_report:
     input:
-        *[figure for name in SESSION_FIGURES for figure in per_session(f"figures/{name}.png")],
-        str(RESULTS / "study" / "figures" / "spectra.png"),
-        str(RESULTS / "study" / "figures" / "measures.png"),
-        str(RESULTS / "study" / "tremor_summary.html"),
-        str(RESULTS / "study" / "measured_vs_true.html"),
+        report_items(),
     output:
-        str(RESULTS / "study" / "report.html"),
+        REPORT,
     params:
         snakefile=workflow.main_snakefile,
         config=config,

@@ -3,7 +3,7 @@ description: Study configuration (config/config.yaml and --config overrides)
 type: object
 additionalProperties: false
 required: [experiments_dir, results_dir, demo, demo_sessions, demo_frames, session_defaults,
-  calibration, colour, detection, stereo, background, bundle, trajectory, spectrum]
+  calibration, colour, detection, stereo, background, bundle, trajectory, spectrum, figures]
 properties:
   experiments_dir:
     type: string
@@ -100,3 +100,10 @@ properties:
         maxItems: 2
       voluntary_cutoff_hz: {type: number, exclusiveMinimum: 0}
       max_gap_s: {type: number, minimum: 0}
+  figures:
+    type: object
+    additionalProperties: false
+    properties:
+      marker_frame: {type: [integer, "null"], minimum: 0}
+      min_freq_hz: {type: number, minimum: 0}
+      qa_trail: {type: integer, minimum: 0}
