@@ -40,6 +40,19 @@ def test_posterior_separates_marker_from_surround():
     assert len(model.bic) == 6 and model.n_components == model.bic_components[np.argmin(model.bic)]
 
 
+def test_marker_spread_admits_nearby_colours_only():
+    # The annotated disc spans hue 109-111: a new frame's JPEG noise reaches a
+    # few hue steps further, a colour 7 steps away is another colour.
+    image, mask = disc_scene((200, 80, 20), CENTRES)
+    hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+    hue, sat = (int(np.median(hsv[mask][:, k])) for k in (0, 1))
+    tight = colour.fit_colour_model([image], [mask], n_components=1, marker_spread=0.0)
+    spread = colour.fit_colour_model([image], [mask], n_components=1)
+    assert tight.lut[hue + 3, sat] < 0.5 < spread.lut[hue + 3, sat]
+    assert spread.lut[hue, sat - 20] > 0.5
+    assert spread.lut[hue + 7, sat] < 0.01 and spread.lut[90, sat] < 0.01
+
+
 def test_red_marker_across_the_hue_wrap():
     # Hues 2 and 177 are 5 degrees of hue apart, not 175: one marker colour.
     image, mask = disc_scene((20, 20, 220), CENTRES[:3])
@@ -134,8 +147,10 @@ def test_real_tool_false_blobs(real_tool):
         assert false <= 1, f"{name}: {false} blobs outside the annotated markers"
 
 
-@pytest.mark.xfail(strict=True, reason="measured 14/19 (74 %): four annotated markers have median saturation < 60, "
-                   "value < 35 or a red hue (98.jpg) and get posterior < 0.3 from hue-saturation alone")
+@pytest.mark.xfail(strict=True, reason="measured 15/19 (79 %): the four misses are 98.jpg's red marker (hue 5; the "
+                   "other images hold almost no red marker pixels), 731.jpg's grey one (saturation 28) and two "
+                   "desaturated ones at 5231.jpg's left edge (saturation 50-57), posterior < 0.25; lower thresholds "
+                   "find one more but give 1-4 false blobs per image")
 def test_real_tool_recall(real_tool):
     markers = sum(r[1] for r in real_tool)
     found = sum(r[2] for r in real_tool)

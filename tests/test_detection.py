@@ -146,14 +146,36 @@ def test_simulated_background_recall_and_false(simulated):
         assert recall >= 0.99 and false < 0.01, (camera, simulated[camera, "background"])
 
 
-@pytest.mark.xfail(strict=True, reason="measured 60 frames: tool recall 87-90 % (misses: small, part-hidden dots on the shaft)")
+@pytest.mark.xfail(strict=True, reason="measured (60 frames, seeds 1-3, both conditions): tool recall 97.8-100 %, "
+                   "misses are 8-11 px slivers of dots 50-60 % visible on the shaft's silhouette")
 def test_simulated_tool_recall_and_false(simulated):
     for camera in ("left", "right"):
         recall, false, _ = simulated[camera, "tool"]
         assert recall >= 0.99 and false < 0.01, (camera, simulated[camera, "tool"])
 
 
-@pytest.mark.xfail(strict=True, reason="measured 60 frames: background median 0.146 (left), 0.168 (right); tool 0.30 px")
-def test_simulated_centre_error(simulated):
-    for key, (_, _, median_error) in simulated.items():
-        assert median_error <= 0.15, (key, simulated)
+def test_simulated_background_centre_error(simulated):
+    for camera in ("left", "right"):
+        assert simulated[camera, "background"][2] <= 0.15, (camera, simulated)
+
+
+@pytest.mark.xfail(strict=True, reason="measured (60 frames, seeds 1-3): tool median 0.20-0.25 px against tool_blob_px; "
+                   "fully visible dots 0.1-0.15, part-hidden slivers 0.25-0.4 (chroma blur across a 4 px wide blob)")
+def test_simulated_tool_centre_error(simulated):
+    for camera in ("left", "right"):
+        assert simulated[camera, "tool"][2] <= 0.15, (camera, simulated)
+
+
+def test_striped_marker_grows_into_one_blob(models):
+    """Chroma subsampling stripes a marker's posterior: seeds above threshold, the rest above grow_threshold."""
+    yy, xx = np.mgrid[:240, :320]
+    centre = (150.3, 100.6)
+    disc = np.hypot(xx - centre[0], yy - centre[1]) <= 8
+    prob = np.zeros((240, 320), np.float32)
+    prob[disc] = np.where((xx[disc] // 2) % 2 == 0, 0.9, 0.35)
+    blobs = detection.detect_blobs(models["background"], prob, threshold=0.5, grow_threshold=0.25)
+    assert len(blobs["x"]) == 1
+    assert np.hypot(blobs["x"][0] - centre[0], blobs["y"][0] - centre[1]) < 0.1
+    assert abs(blobs["area"][0] - disc.sum()) <= 0.1 * disc.sum()
+    stripes_only = detection.detect_blobs(models["background"], prob, threshold=0.5, grow_threshold=0.5)
+    assert len(stripes_only["x"]) == 0 or np.hypot(stripes_only["x"][0] - centre[0], stripes_only["y"][0] - centre[1]) > 0.5

@@ -21,6 +21,7 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 from scipy import ndimage
+from scipy.stats import multivariate_normal
 from sklearn.mixture import GaussianMixture
 
 from tremor import io
@@ -184,8 +185,8 @@ def _fit_mixture(
     return fits[int(np.argmin(bic))], np.array(counts), bic
 
 
-def _mixture_density(gmm: GaussianMixture, features: np.ndarray) -> np.ndarray:
-    return np.exp(gmm.score_samples(features))
+def _mixture_density(means: np.ndarray, covariances: np.ndarray, weights: np.ndarray, features: np.ndarray) -> np.ndarray:
+    return sum(w * multivariate_normal(m, c).pdf(features) for m, c, w in zip(means, covariances, weights))
 
 
 def _cell_disc_area() -> np.ndarray:
@@ -195,11 +196,13 @@ def _cell_disc_area() -> np.ndarray:
 
 
 def _posterior_lut(
-    marker: GaussianMixture, nonmarker_histogram: np.ndarray, uniform_weight: float, prior: float
+    marker: GaussianMixture, nonmarker_histogram: np.ndarray, uniform_weight: float, prior: float, spread: float
 ) -> np.ndarray:
     hue, saturation = np.meshgrid(np.arange(N_HUE), np.arange(N_SAT), indexing="ij")
     cell_area = _cell_disc_area()
-    p_marker = _mixture_density(marker, disc_features(hue.ravel(), saturation.ravel())).reshape(N_HUE, N_SAT) * cell_area
+    covariances = marker.covariances_ + spread**2 * np.eye(2)
+    features = disc_features(hue.ravel(), saturation.ravel())
+    p_marker = _mixture_density(marker.means_, covariances, marker.weights_, features).reshape(N_HUE, N_SAT) * cell_area
     p_marker /= p_marker.sum()
     # The disc has area pi: the uniform floor gives each cell its share of it.
     p_other = (1 - uniform_weight) * nonmarker_histogram / nonmarker_histogram.sum() + uniform_weight * cell_area / np.pi
@@ -235,12 +238,13 @@ def fit_colour_model(
     max_components: int = 6,
     nonmarker_smoothing: tuple[float, float] = (1.5, 3.0),
     uniform_weight: float = 0.02,
+    marker_spread: float = 0.03,
     value_quantile: float = 0.01,
     value_margin: float = 0.8,
     mask_margin_px: int = 3,
     area_margin_low: float = 0.25,
-    area_margin_high: float = 2.0,
-    elongation_margin: float = 1.5,
+    area_margin_high: float = 6.0,
+    elongation_margin: float = 2.0,
     fill_margin: float = 0.7,
     max_samples: int = 5000,
     seed: int = 0,
@@ -260,6 +264,12 @@ def fit_colour_model(
         bins (hue wraps around).
     uniform_weight : float
         Weight of the uniform floor in the non-marker density.
+    marker_spread : float
+        Standard deviation (on the unit hue-saturation disc) added to every
+        marker component when tabulating the posterior: a few annotated
+        frames under-sample the colour noise that JPEG chroma quantisation
+        gives new frames, and a mixture fit tightly to them splits markers
+        into stripes.
     value_quantile, value_margin : float
         ``value_min`` is ``value_margin`` times this quantile of the marker
         pixels' HSV value: darker pixels (shadows look blue) are never markers.
@@ -268,10 +278,13 @@ def fit_colour_model(
         masks are not exact at the marker's edge.
     area_margin_low, area_margin_high : float
         Blob area limits as multiples of the smallest and largest annotated
-        marker; the low margin lets a half-hidden marker through.
+        marker; the low margin lets a half-hidden marker through, the high one
+        a marker nearer the objective than any annotated one (the blob region
+        also reaches past a hand-drawn mask into the blurred edge).
     elongation_margin, fill_margin : float
         Shape limits: the annotated markers' largest elongation times the first,
-        their smallest fill times the second.
+        their smallest fill times the second; a dot seen edge-on on the shaft
+        is more elongated than the few annotated frames show.
     max_samples : int
         Pixels drawn (at random) for each mixture fit.
     seed : int
@@ -314,7 +327,7 @@ def fit_colour_model(
     nonmarker_histogram = np.zeros((N_HUE, N_SAT))
     np.add.at(nonmarker_histogram, (bright_other[:, 0], bright_other[:, 1]), 1)
     nonmarker_histogram = ndimage.gaussian_filter(nonmarker_histogram, nonmarker_smoothing, mode=("wrap", "nearest"))
-    lut = _posterior_lut(marker_gmm, nonmarker_histogram, uniform_weight, prior)
+    lut = _posterior_lut(marker_gmm, nonmarker_histogram, uniform_weight, prior, marker_spread)
     model = ColourModel(
         histogram=histogram,
         gmm_means=marker_gmm.means_,

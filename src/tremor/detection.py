@@ -32,38 +32,47 @@ def _empty_blobs() -> dict[str, np.ndarray]:
     return {name: np.zeros(0) for name in BLOB_FIELDS}
 
 
-def _patch_moments(weights: np.ndarray, xx: np.ndarray, yy: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Zeroth, first and central second moments of each (n, P, P) patch."""
-    m0 = weights.sum(axis=(1, 2))
+def _patch_moments(weights: np.ndarray, x0: np.ndarray, y0: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Zeroth, first and central second moments of each (n, P, P) patch whose corner pixel is (x0, y0).
+
+    Sums over the patch are products with the pixel coordinates (row and
+    column sums, then small matrix products): a few passes over the
+    patches instead of one per moment.
+    """
+    span = np.arange(weights.shape[1], dtype=float)
+    m0 = weights.sum(axis=(1, 2), dtype=float)
     safe = np.where(m0 > 0, m0, 1)
-    mx = (weights * xx).sum(axis=(1, 2)) / safe
-    my = (weights * yy).sum(axis=(1, 2)) / safe
-    dx, dy = xx - mx[:, None, None], yy - my[:, None, None]
-    cxx = (weights * dx * dx).sum(axis=(1, 2)) / safe
-    cyy = (weights * dy * dy).sum(axis=(1, 2)) / safe
-    cxy = (weights * dx * dy).sum(axis=(1, 2)) / safe
-    return m0, mx, my, cxx, cyy, cxy
+    by_column = weights.sum(axis=1, dtype=float)
+    by_row = weights.sum(axis=2, dtype=float)
+    mx, my = by_column @ span / safe, by_row @ span / safe
+    cxx = by_column @ span**2 / safe - mx**2
+    cyy = by_row @ span**2 / safe - my**2
+    cxy = (weights @ span) @ span / safe - mx * my
+    return m0, x0 + mx, y0 + my, cxx, cyy, cxy
 
 
-def _largest_component(inside: np.ndarray) -> np.ndarray:
-    """Keep, in each (n, P, P) window, only its largest 8-connected component.
+def _strongest_component(candidate: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """Keep, in each (n, P, P) window, the 8-connected component of ``candidate`` with most ``seed`` pixels.
 
     Colour fringes (JPEG chroma subsampling) leave specks next to a marker
-    that would bias its shape and centre. The windows are labelled in one call,
-    stacked with an empty row between them so that no component spans two.
+    that would bias its shape and centre, and split a marker into stripes at
+    a single threshold: growing from the seeds into the weaker candidate
+    pixels rejoins them. The windows are labelled in one call, stacked with
+    an empty row between them so that no component spans two.
     """
-    n, size = inside.shape[:2]
+    n, size = candidate.shape[:2]
     stacked = np.zeros((n, size + 1, size), np.uint8)
-    stacked[:, :size] = inside
+    stacked[:, :size] = candidate
     count, labels, stats, _ = cv2.connectedComponentsWithStats(stacked.reshape(-1, size), connectivity=8)
     if count < 2:
-        return np.zeros(inside.shape, bool)
+        return np.zeros(candidate.shape, bool)
+    labels = labels.reshape(n, size + 1, size)[:, :size]
+    seeds = np.bincount(labels[seed & candidate], minlength=count)[1:]
     window = stats[1:, cv2.CC_STAT_TOP] // (size + 1)
-    order = np.lexsort((-stats[1:, cv2.CC_STAT_AREA], window))
+    order = np.lexsort((-seeds, window))
     first = order[np.r_[True, window[order][1:] != window[order][:-1]]]
     best = np.zeros(n, np.int64)
-    best[window[first]] = first + 1
-    labels = labels.reshape(n, size + 1, size)[:, :size]
+    best[window[first]] = np.where(seeds[first] > 0, first + 1, 0)
     return (labels == best[:, None, None]) & (best[:, None, None] > 0)
 
 
@@ -72,18 +81,23 @@ def detect_blobs(
     bgr_or_prob: np.ndarray,
     *,
     threshold: float = 0.5,
+    grow_threshold: float = 0.25,
     coarse_threshold: float = 0.3,
     downsample: int = 2,
     window_pad_px: int = 4,
+    centre_ring_px: int = 2,
     coarse: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """The marker blobs of one image.
 
-    Blobs are the connected components of ``posterior > threshold`` on a
-    downsampled image; each is then measured in a full-resolution window
-    around it: area and shape from the thresholded pixels, the centre as the
-    posterior-weighted centroid of those pixels and the ring just outside them
-    (the partly covered edge pixels, which carry the sub-pixel information).
+    Candidate blobs are the connected components of ``posterior >
+    coarse_threshold`` on a downsampled image; each is then measured in a
+    full-resolution window around it: the blob is the region of ``posterior >
+    grow_threshold`` connected to most ``posterior > threshold`` seeds, area
+    and shape come from that region, the centre is the posterior-weighted
+    centroid of the region and a ring of ``centre_ring_px`` around it (the
+    partly covered, chroma-blurred edge pixels, which carry the sub-pixel
+    information).
 
     Parameters
     ----------
@@ -92,7 +106,9 @@ def detect_blobs(
         A BGR image, or a probability image from :func:`colour.probability_image`
         (then searched at full resolution).
     threshold : float
-        Posterior above which a pixel belongs to a blob.
+        Posterior above which a pixel seeds a blob.
+    grow_threshold : float
+        Posterior above which a pixel connected to a seed belongs to its blob.
     coarse_threshold : float
         Posterior above which a downsampled pixel starts a candidate blob; lower
         than ``threshold`` since downsampling mixes a small marker's colour
@@ -102,14 +118,17 @@ def detect_blobs(
         pixels wide at this scale.
     window_pad_px : int
         Margin of the full-resolution window around a coarse blob.
+    centre_ring_px : int
+        Width of the ring of edge pixels around the blob that the centroid
+        takes in (a square dilation of this radius).
     coarse : (h/d, w/d) float32, optional
         The coarse probability image, where the caller has it already.
 
     Returns
     -------
     dict of (n,) float arrays
-        ``x``, ``y`` (px, pixel centres at integers), ``area`` (px above
-        threshold), ``score`` (mean posterior inside the blob).
+        ``x``, ``y`` (px, pixel centres at integers), ``area`` (px in the
+        blob region), ``score`` (mean posterior inside the blob).
     """
     is_prob = bgr_or_prob.ndim == 2
     scale = 1 if is_prob else downsample
@@ -137,31 +156,42 @@ def detect_blobs(
     ids = labels[starts[keep, 1], starts[keep, 0]]
     # One window size for all blobs of the image, so that all windows are
     # measured in a handful of whole-array operations, not a Python loop.
-    size = int(max(w.max(), h.max()) * scale + 2 * window_pad_px)
-    x0 = ((left + w / 2) * scale - size / 2).astype(int)
-    y0 = ((top + h / 2) * scale - size / 2).astype(int)
+    # Windows start on the coarse grid, so that each window's coarse labels are
+    # a plain block of the label image, repeated to full resolution.
+    cells = int(np.ceil((max(w.max(), h.max()) * scale + 2 * window_pad_px) / scale))
+    size = cells * scale
+    x0 = (np.floor(left + w / 2 - cells / 2) * scale).astype(int)
+    y0 = (np.floor(top + h / 2 - cells / 2) * scale).astype(int)
     span = np.arange(size)
     xx = x0[:, None, None] + span[None, None, :]
     yy = y0[:, None, None] + span[None, :, None]
     valid = (xx >= 0) & (xx < width) & (yy >= 0) & (yy < height)
-    xc, yc = np.clip(xx, 0, width - 1), np.clip(yy, 0, height - 1)
     if is_prob:
-        probability = coarse[yc, xc]
+        probability = coarse[np.clip(yy, 0, height - 1), np.clip(xx, 0, width - 1)]
     else:
-        window = cv2.cvtColor(bgr_or_prob[yc, xc].reshape(-1, size, 3), cv2.COLOR_BGR2HSV)
+        window = cv2.cvtColor(bgr_or_prob[np.clip(yy, 0, height - 1), np.clip(xx, 0, width - 1)].reshape(-1, size, 3),
+                              cv2.COLOR_BGR2HSV)
         probability = lut_lookup(model, hsv_index(window), window[..., 2]).reshape(-1, size, size)
-    own = (labels[yc // scale, xc // scale] == ids[:, None, None]).astype(np.uint8).reshape(-1, size)
-    near = cv2.dilate(own, np.ones((2 * scale + 1, 2 * scale + 1), np.uint8)).reshape(-1, size, size) > 0
-    inside = _largest_component((probability > threshold) & near & valid)
-    ring = (cv2.dilate(inside.astype(np.uint8).reshape(-1, size), np.ones((3, 3), np.uint8)).reshape(-1, size, size) > 0) & valid
-    area, _, _, sxx, syy, sxy = _patch_moments(inside.astype(np.float32), xx, yy)
+    cell = np.arange(cells)
+    block = labels[np.clip(y0[:, None, None] // scale + cell[None, :, None], 0, labels.shape[0] - 1),
+                   np.clip(x0[:, None, None] // scale + cell[None, None, :], 0, labels.shape[1] - 1)]
+    own = (block == ids[:, None, None]).astype(np.uint8).reshape(-1, cells)
+    near = cv2.dilate(own, np.ones((3, 3), np.uint8)).reshape(-1, cells, cells) > 0
+    near = near.repeat(scale, axis=1).repeat(scale, axis=2)
+    candidate = (probability > grow_threshold) & near & valid
+    inside = _strongest_component(candidate, probability > threshold)
+    # Chroma subsampling blurs a marker's colour edge over about two pixels: the
+    # centroid must take in all of that edge, not just the pixels next to the blob.
+    ring_kernel = np.ones((2 * centre_ring_px + 1,) * 2, np.uint8)
+    ring = (cv2.dilate(inside.astype(np.uint8).reshape(-1, size), ring_kernel).reshape(-1, size, size) > 0) & valid
+    area, _, _, sxx, syy, sxy = _patch_moments(inside.astype(np.float32), x0, y0)
     # +1/12: a pixel is a unit square, not a point; keeps 1-pixel-wide blobs finite.
     sxx, syy = sxx + 1 / 12, syy + 1 / 12
     root = np.sqrt(((sxx - syy) / 2) ** 2 + sxy**2)
     high, low = (sxx + syy) / 2 + root, np.maximum((sxx + syy) / 2 - root, 1e-12)
     elongation = np.sqrt(high / low)
     fill = area / (4 * np.pi * np.sqrt(high * low))
-    weight, x, y, *_ = _patch_moments(np.where(ring, probability, 0), xx, yy)
+    weight, x, y, *_ = _patch_moments(np.where(ring, probability, 0), x0, y0)
     score = (probability * inside).sum(axis=(1, 2)) / np.maximum(area, 1)
     good = (
         (area >= model.area_min) & (area <= model.area_max)
