@@ -72,9 +72,6 @@ def _background_errors(session):
     return unaligned, aligned
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "detector: blob centres 0.13-0.17 px from the true projections (median, fully visible markers); the detected "
-    "blobs matched to the truth by hand triangulate to 0.0705 mm median error (truth px: 0.0000 mm), above 0.05 mm"))
 def test_background_median_error(session):
     unaligned, aligned = _background_errors(session)
     print(f"background median error: unaligned {np.median(unaligned):.4f} mm, aligned {np.median(aligned):.4f} mm; "

@@ -23,10 +23,13 @@ N_FRAMES = 90
 SEED = 1
 FPS = 30.0
 
+# What limits the instrument today (measured on this session): the model learnt from
+# one frame holds 3 of the 4 dots (they sit round the shaft, 2-3 seen at a time), and the
+# tool dots triangulate ~0.2 mm off in depth (an oblique dot's blob centroid shifts
+# differently in the two cameras); fitting in 3D turns that into centroid error.
 TOOL_MODEL_FAILS = (
-    "tool.learn_tool_model: this session shows only 2-3 of the 4 dots at a time (they sit round the shaft), so the "
-    "model, seeded from one frame's dots, has 2 markers and track_tool, which needs 3 to acquire a pose, tracks no "
-    "frame (measured: 0 of 90); needs a model grown across frames")
+    "tool: model of 3 of 4 dots, fitted in 3D to dots ~0.2 mm off in depth; measured RMSE 0.183 mm after "
+    "alignment (0.624 unaligned), band RMS 0.084 vs true 0.058 mm, matched points up to 0.548 mm from their marker")
 
 
 @pytest.fixture(scope="module")
@@ -127,7 +130,6 @@ def _two_markers_visible(truth):
     return visible.sum(1) >= 2
 
 
-@pytest.mark.xfail(strict=True, reason=TOOL_MODEL_FAILS)
 def test_tracked_fraction(session):
     needed = _two_markers_visible(session["truth"])
     fraction = session["path"]["tracked"][needed].mean()
