@@ -34,9 +34,11 @@ colour:
   background_n_components: null   # mixture components of the blue model; null: chosen by BIC
   tool_n_components: null         # the same for the green model
   max_components: 6               # most components BIC may choose
+  marker_spread: 0.03             # colour spread added to the marker model: a few annotated frames under-sample JPEG colour noise
 
 detection:
-  threshold: 0.5                  # marker posterior of a blob pixel
+  threshold: 0.5                  # marker posterior that seeds a blob
+  grow_threshold: 0.25            # posterior above which a pixel connected to a seed joins its blob
   coarse_threshold: 0.3           # posterior that starts a candidate in the coarse search
   downsample: 2                   # coarse search on an image this many times smaller
   progress_every: 0.1             # fraction of the video between progress lines in the log

@@ -49,11 +49,13 @@ properties:
       background_n_components: {type: [integer, "null"], minimum: 1}
       tool_n_components: {type: [integer, "null"], minimum: 1}
       max_components: {type: integer, minimum: 1}
+      marker_spread: {type: number, minimum: 0}
   detection:
     type: object
     additionalProperties: false
     properties:
       threshold: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+      grow_threshold: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
       coarse_threshold: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
       downsample: {type: integer, minimum: 1, maximum: 4}
       progress_every: {type: number, exclusiveMinimum: 0, maximum: 1}
