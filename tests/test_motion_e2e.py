@@ -23,13 +23,16 @@ N_FRAMES = 90
 SEED = 1
 FPS = 30.0
 
-# What limits the instrument today (measured on this session): the model learnt from
-# one frame holds 3 of the 4 dots (they sit round the shaft, 2-3 seen at a time), and the
-# tool dots triangulate ~0.2 mm off in depth (an oblique dot's blob centroid shifts
-# differently in the two cameras); fitting in 3D turns that into centroid error.
+# What limits the instrument today (measured on this session, poses and model fitted on the pixels):
+# the truth centroid is that of all 5 markers but one is never seen in both cameras, so even the true
+# centroid of the 4 seen ones is 0.109 mm RMS from it after one rigid alignment (the tool rolls -71..40 deg);
+# and the detected tool blob centres scatter 0.1-0.6 px about the truth blobs (most for oblique markers).
 TOOL_MODEL_FAILS = (
-    "tool: model of 3 of 4 dots, fitted in 3D to dots ~0.2 mm off in depth; measured RMSE 0.183 mm after "
-    "alignment (0.624 unaligned), band RMS 0.084 vs true 0.058 mm, matched points up to 0.548 mm from their marker")
+    "tool: model of 4 of 5 markers (one is never seen in both cameras, and the true centroid of the other 4 is "
+    "itself 0.109 mm RMS from tool_centroid after alignment); measured RMSE 0.148 mm after alignment (0.514 "
+    "unaligned), 0.083 mm against the true centroid of its own 4 markers; band RMS 0.075 vs true 0.058 mm (on the "
+    "truth blob centres the same fit gives 0.064 mm: the detected tool blob centres are the limit); matched points, "
+    "none of them the second instrument's, up to 0.548 mm from their marker (triangulation depth error)")
 
 
 @pytest.fixture(scope="module")
@@ -48,9 +51,10 @@ def session(tmp_path_factory):
                                    points["background_px_right"], points["background_observed_left"],
                                    points["background_observed_right"], session="motion")
         T = motion["T_to_first"]
+        pixels = dict(rig=rig, tool_px_left=points["tool_px_left"], tool_px_right=points["tool_px_right"])
         model = tool.learn_tool_model(points["tool_xyz"], points["tool_frame"], N_FRAMES,
-                                      marker_count=truth["tool_markers_body"].shape[0], T_to_first=T)
-        track = tool.track_tool(model, points["tool_xyz"], points["tool_frame"], N_FRAMES, T_to_first=T)
+                                      marker_count=truth["tool_markers_body"].shape[0], T_to_first=T, **pixels)
+        track = tool.track_tool(model, points["tool_xyz"], points["tool_frame"], N_FRAMES, T_to_first=T, **pixels)
         path = tool.trajectory(track, T, FPS)
     return {"truth": truth, "points": points, "motion": motion, "model": model, "track": track, "path": path}
 

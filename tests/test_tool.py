@@ -7,7 +7,7 @@ from scipy.signal import butter, sosfiltfilt
 from scipy.spatial.transform import Rotation
 
 from test_bundle import WORKING_POINT, background_scene, triangulate
-from tremor import bundle, tool
+from tremor import bundle, io, tool
 from tremor.rigid import apply, fit_rigid
 
 FPS = 30.0
@@ -62,7 +62,7 @@ def tool_scene(moving: bool = True, seed: int = 2) -> dict:
         visible[start, keep] = True
     visible[120:122] = False   # a short gap: filled
     visible[250:262] = False   # a long gap: NaN
-    xyz, frame, truth_index = [], [], []
+    xyz, frame, truth_index, pixels_left, pixels_right = [], [], [], [], []
     for i in range(N_FRAMES):
         pts = [world[i, visible[i]], other_world[i, rng.random(4) > 0.2]]
         strays = rng.integers(0, 3)
@@ -71,10 +71,13 @@ def tool_scene(moving: bool = True, seed: int = 2) -> dict:
         px_l = rig.project(points, "left") + rng.normal(0, 0.1, (len(points), 2))
         px_r = rig.project(points, "right") + rng.normal(0, 0.1, (len(points), 2))
         xyz.append(triangulate(rig, px_l, px_r))
+        pixels_left.append(px_l)
+        pixels_right.append(px_r)
         frame.append(np.full(len(points), i))
         truth_index.append(np.concatenate([np.flatnonzero(visible[i]), np.full(len(points) - visible[i].sum(), -1)]))
     data.update(model_true=model_true, tool_world=world, visible=visible, tool_xyz=np.concatenate(xyz),
-                tool_frame=np.concatenate(frame), truth_index=np.concatenate(truth_index),
+                tool_frame=np.concatenate(frame), tool_px_left=np.concatenate(pixels_left),
+                tool_px_right=np.concatenate(pixels_right), truth_index=np.concatenate(truth_index),
                 centroid_true=world.mean(1))
     return data
 
@@ -119,6 +122,50 @@ def test_trajectory_follows_the_centroid(moving):
     assert fraction >= 0.95
     # The two-marker frames are tracked too.
     assert traj["tracked"][[40, 41, 42, 90, 91]].all()
+
+
+def test_fit_on_pixels_beats_the_fit_in_3d(moving):
+    T = moving["motion"]["T_to_first"]
+    pixels = dict(rig=moving["rig"], tool_px_left=moving["tool_px_left"], tool_px_right=moving["tool_px_right"])
+    model = tool.learn_tool_model(moving["tool_xyz"], moving["tool_frame"], N_FRAMES, T_to_first=T, **pixels)
+    track = tool.track_tool(model, moving["tool_xyz"], moving["tool_frame"], N_FRAMES, T_to_first=T, **pixels)
+    traj = tool.trajectory(track, T, FPS)
+    assert model.shape == (5, 3)
+    aligned, _ = _aligned_rmse(traj["xyz"], moving["centroid_true"])
+    aligned_3d, _ = _aligned_rmse(moving["traj"]["xyz"], moving["centroid_true"])
+    print(f"\nxyz RMSE aligned: fit on pixels {aligned:.4f} mm, fit in 3D {aligned_3d:.4f} mm")
+    assert aligned < aligned_3d and aligned <= 0.05
+    assert np.array_equal(traj["tracked"], moving["traj"]["tracked"])
+
+
+def test_pixels_of_the_wrong_shape_are_refused(moving):
+    with pytest.raises(io.InputError, match="tool_px_right"):
+        tool.track_tool(moving["model"], moving["tool_xyz"], moving["tool_frame"], N_FRAMES, rig=moving["rig"],
+                        tool_px_left=moving["tool_px_left"], tool_px_right=moving["tool_px_right"][1:])
+
+
+def test_an_unmodelled_marker_does_not_rename_the_tracked_ones():
+    # Markers evenly spaced along the shaft: the triple 1-2-3 fits the model of 0-1-2 shifted by one marker.
+    angle = np.radians([90.0, 60.0, 110.0, 80.0])
+    body = np.stack([1.8 * np.arange(4), 0.7 * np.cos(angle), 0.7 * np.sin(angle)], 1)
+    model = body[:3] - body[:3].mean(0)
+    n = 20
+    t = np.arange(n) / FPS
+    xyz, frame, truth_index = [], [], []
+    for i in range(n):
+        seen = [0, 1, 2] if i < 10 else [1, 2, 3]
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_rotvec([0.3, 0.1 + 0.05 * t[i], 0.0]).as_matrix()
+        pose[:3, 3] = WORKING_POINT + [0.2 * t[i], 0.0, 0.0]
+        xyz.append(apply(pose, body[seen]))
+        frame += [i] * 3
+        truth_index += seen
+    track = tool.track_tool(model, np.concatenate(xyz), np.array(frame), n)
+    index, truth_index = track["marker_index"], np.array(truth_index)
+    assert (index[truth_index == 3] == -1).all()
+    for marker in (1, 2):
+        assert (index[truth_index == marker] == marker).all()
+    assert (track["n_markers_used"] >= 2).all()
 
 
 def test_gaps_short_filled_long_nan(moving):
@@ -189,8 +236,6 @@ def test_no_two_markers_gives_nan_trajectory():
 
 
 def test_write_trajectory(tmp_path, moving):
-    from tremor import io
-
     path = tool.write_trajectory(tmp_path / "trajectory.h5", moving["traj"], session="s", params={"gate_mm": 1.0},
                                  fps=FPS)
     data, attrs = io.read_h5(path)

@@ -12,6 +12,14 @@ orientation from the previous frame, turned by the smallest rotation that
 aligns the pair: the roll about the pair's axis, which two points cannot
 give, is kept from the previous frame.
 
+Given the rig and each point's pixels, every pose is then refined on the
+matched markers' pixels in both cameras, and the model's markers likewise:
+a triangulated point is far less certain in depth than across (the
+baseline is short against the working distance), and pixel residuals weigh
+each direction by what the cameras actually see. Markers
+never seen with the seed frame's are added where unmatched points of posed
+frames gather in the model's coordinates (when ``marker_count`` is known).
+
 ``method="longest_track"`` reproduces the original prototype instead:
 nearest-neighbour linking of the triangulated points, longest track kept.
 """
@@ -24,9 +32,11 @@ from typing import Any, Mapping
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from tremor import io
+from tremor.calibration import StereoRig
 from tremor.bundle import apply_per_frame, interpolate_transforms
 from tremor.rigid import apply, fit_rigid, fit_rigid_robust
 
@@ -47,6 +57,21 @@ def _check_points(tool_xyz, tool_frame, n_frames):
         raise io.InputError(f"tool_frame must lie in [0, {n_frames}), found {tool_frame.min()}..{tool_frame.max()}")
     finite = np.isfinite(tool_xyz).all(1)
     return tool_xyz[finite], tool_frame[finite]
+
+
+def _check_pixels(tool_xyz, tool_px_left, tool_px_right):
+    """Each camera's pixels of the finite points (as :func:`_check_points` keeps them)."""
+    tool_xyz = np.asarray(tool_xyz, dtype=float).reshape(-1, 3)
+    if tool_px_left is None or tool_px_right is None:
+        raise io.InputError("refining the instrument's pose on pixels needs tool_px_left and tool_px_right")
+    finite = np.isfinite(tool_xyz).all(1)
+    pixels = []
+    for name, px in (("tool_px_left", tool_px_left), ("tool_px_right", tool_px_right)):
+        px = np.asarray(px, dtype=float)
+        if px.shape != (len(tool_xyz), 2):
+            raise io.InputError(f"{name} must be ({len(tool_xyz)}, 2), one pixel per tool_xyz point; got {px.shape}")
+        pixels.append(px[finite])
+    return pixels
 
 
 def link_tracks(tool_xyz: np.ndarray, tool_frame: np.ndarray, n_frames: int, *, link_mm: float = 1.0,
@@ -125,6 +150,81 @@ def _rigid_groups(tool_xyz, tool_frame, track, *, min_overlap, rigid_tol_mm, see
     return labels
 
 
+def _project_pair(rig, xyz):
+    """(k, 3) left-camera points, mm -> (k, 4) distorted pixels, left then right."""
+    return np.hstack([rig.project(xyz, "left"), rig.project(xyz, "right")])
+
+
+def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_left: np.ndarray,
+                 tool_px_right: np.ndarray, tool_frame: np.ndarray, marker_index: np.ndarray, *, iterations: int = 5,
+                 pixel_sigma_px: float = 0.2, huber_px: float = 0.6, rotation_prior_deg: float = 2.0) -> np.ndarray:
+    """Poses re-fitted to the matched markers' pixels in both cameras (Gauss-Newton, all frames at once).
+
+    Triangulated points are far less certain in depth than across the line
+    of sight; pixel residuals weigh each direction by what the cameras see.
+
+    Parameters
+    ----------
+    model : (m, 3) ndarray
+        Marker positions, model coordinates, mm.
+    pose : (n_frames, 4, 4) ndarray
+        Warm start, model to left camera (NaN where not tracked).
+    rig : StereoRig
+    tool_px_left, tool_px_right : (k, 2) ndarray
+        Each point's detected (distorted) pixel in each camera.
+    tool_frame, marker_index : (k,) int ndarray
+        Frame and matched model row (-1 unmatched) of each point.
+    iterations : int
+        Gauss-Newton steps.
+    pixel_sigma_px : float
+        Detector noise, px.
+    huber_px : float
+        Residual beyond which a camera's observation is down-weighted, px.
+    rotation_prior_deg : float
+        Scale of a frame's rotation change from its warm start: fixes the roll
+        about a two-marker pair's axis, which its pixels cannot give.
+
+    Returns
+    -------
+    (n_frames, 4, 4) ndarray
+    """
+    pose = np.array(pose, dtype=float)
+    use = (marker_index >= 0) & np.isfinite(pose[tool_frame]).all((1, 2))
+    use &= np.isfinite(tool_px_left).all(1) & np.isfinite(tool_px_right).all(1)
+    if not use.any():
+        return pose
+    frames, frame = np.unique(tool_frame[use], return_inverse=True)
+    body = model[marker_index[use]]
+    observed = np.hstack([tool_px_left[use], tool_px_right[use]])
+    rotation0, translation0 = Rotation.from_matrix(pose[frames, :3, :3]), pose[frames, :3, 3]
+    state = np.zeros((len(frames), 6))
+    prior = np.diag(np.r_[np.full(3, (pixel_sigma_px / np.radians(rotation_prior_deg)) ** 2), np.zeros(3)])
+
+    def predict(state):
+        rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
+        return _project_pair(rig, rotation[frame].apply(body) + translation0[frame] + state[frame, 3:])
+
+    step = 1e-6
+    for _ in range(iterations):
+        predicted = predict(state)
+        residual = observed - predicted
+        # By hand rather than least_squares per frame (too slow on long videos): seven projections of all points,
+        # numerical Jacobian, one batched 6x6 solve per frame.
+        jacobian = np.stack([(predict(state + step * np.eye(6)[c]) - predicted) / step for c in range(6)], axis=2)
+        size = np.linalg.norm(residual.reshape(-1, 2, 2), axis=2)
+        weight = np.repeat(np.minimum(1.0, huber_px / np.maximum(size, 1e-12)), 2, axis=1)
+        hessian = np.zeros((len(frames), 6, 6))
+        gradient = np.zeros((len(frames), 6))
+        np.add.at(hessian, frame, np.einsum("kri,kr,krj->kij", jacobian, weight, jacobian))
+        np.add.at(gradient, frame, np.einsum("kri,kr,kr->ki", jacobian, weight, residual))
+        gradient[:, :3] -= prior[0, 0] * state[:, :3]
+        state = state + np.linalg.solve(hessian + prior + 1e-9 * np.eye(6), gradient[..., None])[..., 0]
+    rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
+    pose[frames, :3, :3] = rotation.as_matrix()
+    pose[frames, :3, 3] = translation0 + state[:, 3:]
+    return pose
+
+
 def learn_tool_model(
     tool_xyz: np.ndarray,
     tool_frame: np.ndarray,
@@ -137,6 +237,12 @@ def learn_tool_model(
     min_overlap: int = 30,
     rigid_tol_mm: float = 0.15,
     gate_mm: float = 1.0,
+    grow_cluster_mm: float = 0.3,
+    grow_min_frames: int = 8,
+    refinements: int = 2,
+    rig: StereoRig | None = None,
+    tool_px_left: np.ndarray | None = None,
+    tool_px_right: np.ndarray | None = None,
 ) -> np.ndarray:
     """Learn the instrument's rigid marker set from the session.
 
@@ -162,7 +268,20 @@ def learn_tool_model(
         Largest standard deviation of the distance between two tracks of one
         rigid body, mm.
     gate_mm : float
-        Association gate of the refining :func:`track_tool` pass, mm.
+        Association gate of the refining :func:`track_tool` passes, mm.
+    grow_cluster_mm : float
+        With ``marker_count`` given, a marker missing from the seed frame is
+        added where unmatched points
+        of posed frames gather within this distance in the model's
+        coordinates, mm.
+    grow_min_frames : int
+        Frames such a gathering must span.
+    refinements : int
+        Passes of tracking, averaging in the model's coordinates and growing.
+    rig : StereoRig, optional
+        With ``tool_px_left`` and ``tool_px_right``: poses and marker positions
+        are refined on the pixels (see :func:`track_tool`).
+    tool_px_left, tool_px_right : (k, 2) ndarray, optional
 
     Returns
     -------
@@ -171,6 +290,8 @@ def learn_tool_model(
         centroid), mm; (0, 3) with a warning when no rigid set of at least two
         markers is seen.
     """
+    if rig is not None:
+        tool_px_left, tool_px_right = _check_pixels(tool_xyz, tool_px_left, tool_px_right)
     tool_xyz, tool_frame = _check_points(tool_xyz, tool_frame, n_frames)
     linked = apply_per_frame(T_to_first[tool_frame], tool_xyz) if T_to_first is not None else tool_xyz
     track = link_tracks(linked, tool_frame, n_frames, link_mm=link_mm, max_skip=max_skip)
@@ -194,23 +315,97 @@ def learn_tool_model(
         seed_frame = int(np.flatnonzero(per_frame == marker_count)[0])
     else:
         seed_frame = int(np.argmax(per_frame))
-        if marker_count is not None:
-            warnings.warn(f"the instrument shows at most {per_frame.max()} of its {marker_count} markers together; "
-                          f"modelling {per_frame.max()}", stacklevel=2)
-    seed = tool_xyz[in_group & (tool_frame == seed_frame)]
-    seed = seed - seed.mean(0)
-    # Refine by averaging every frame's matched markers in the model's coordinates (generalised Procrustes).
-    fitted = track_tool(seed, tool_xyz, tool_frame, n_frames, T_to_first=T_to_first, gate_mm=gate_mm,
-                        max_gap=0, start_frame=seed_frame)
-    body = np.full((len(tool_xyz), 3), np.nan)
+    model = tool_xyz[in_group & (tool_frame == seed_frame)]
+    model = model - model.mean(0)
+    pixels = dict(rig=rig, tool_px_left=tool_px_left, tool_px_right=tool_px_right) if rig is not None else {}
+    for _ in range(refinements):
+        fitted = track_tool(model, tool_xyz, tool_frame, n_frames, T_to_first=T_to_first, gate_mm=gate_mm,
+                            max_gap=0, start_frame=seed_frame, **pixels)
+        model = _model_from_poses(model, tool_xyz, tool_frame, fitted, min_markers=3)
+        if marker_count is not None and len(model) < marker_count:
+            model = _grow_model(model, tool_xyz, tool_frame, track, fitted, gate_mm=gate_mm, cluster_mm=grow_cluster_mm,
+                                min_frames=grow_min_frames, max_markers=marker_count)
+        if rig is not None:
+            model = _refine_model(model, rig, tool_px_left, tool_px_right, tool_frame, fitted)
+        model = model - model.mean(0)
+    if marker_count is not None and len(model) < marker_count:
+        warnings.warn(f"only {len(model)} of the instrument's {marker_count} markers are seen in both cameras with "
+                      f"others (at most {per_frame.max()} together); modelling {len(model)}", stacklevel=2)
+    return model
+
+
+def _model_from_poses(model, tool_xyz, tool_frame, fitted, *, min_markers):
+    """Every frame's matched markers carried into the model's coordinates, median per marker (generalised Procrustes)."""
     matched = fitted["marker_index"] >= 0
-    good_frames = fitted["n_markers_used"] >= 3
-    use = matched & good_frames[tool_frame]
-    inverse = np.linalg.inv(fitted["pose"][tool_frame[use]])
-    body[use] = apply_per_frame(inverse, tool_xyz[use])
-    model = np.array([np.median(body[use & (fitted["marker_index"] == j)], axis=0)
-                      if (use & (fitted["marker_index"] == j)).any() else seed[j] for j in range(len(seed))])
-    return model - model.mean(0)
+    use = matched & (fitted["n_markers_used"] >= min_markers)[tool_frame]
+    body = np.full((len(tool_xyz), 3), np.nan)
+    body[use] = apply_per_frame(np.linalg.inv(fitted["pose"][tool_frame[use]]), tool_xyz[use])
+    return np.array([np.median(body[use & (fitted["marker_index"] == j)], axis=0)
+                     if (use & (fitted["marker_index"] == j)).any() else model[j] for j in range(len(model))])
+
+
+def _grow_model(model, tool_xyz, tool_frame, track, fitted, *, gate_mm, cluster_mm, min_frames, max_markers,
+                min_fraction=0.6):
+    """Markers never seen with the seed frame's: unmatched points that stay at one place in the model's coordinates.
+
+    Only points of frames posed from two or more known markers are used. A
+    gathering is kept when most of its tracks' points fall in it: a
+    second instrument or stray blob, moving in those coordinates, gathers
+    only for a while along its track.
+    """
+    posed = np.isfinite(fitted["pose"]).all((1, 2)) & (fitted["n_markers_used"] >= 2)
+    candidate = np.flatnonzero((fitted["marker_index"] < 0) & posed[tool_frame])
+    body = apply_per_frame(np.linalg.inv(fitted["pose"][tool_frame[candidate]]), tool_xyz[candidate])
+    if len(model):
+        keep = np.linalg.norm(body[:, None] - model[None], axis=2).min(1) > gate_mm
+        body, candidate = body[keep], candidate[keep]
+    frame, track = tool_frame[candidate], track[candidate]
+    if len(body) == 0:
+        return model
+    neighbours = cKDTree(body).query_ball_point(body, cluster_mm)
+    support = np.array([len(np.unique(frame[row])) for row in neighbours])
+    taken = np.zeros(len(body), dtype=bool)
+    for best in np.argsort(-support, kind="stable"):
+        if support[best] < min_frames or (max_markers is not None and len(model) >= max_markers):
+            break
+        members = np.array([j for j in neighbours[best] if not taken[j]], dtype=int)
+        if len(np.unique(frame[members])) < min_frames:
+            continue
+        own_tracks = np.isin(track, track[members]) & ~taken
+        if len(members) < min_fraction * own_tracks.sum():
+            continue
+        model = np.vstack([model, np.median(body[members], axis=0)])
+        taken[members] = True
+    return model
+
+
+def _refine_model(model, rig, tool_px_left, tool_px_right, tool_frame, fitted, *, iterations=3, huber_px=0.6):
+    """Each marker's model position re-fitted to its pixels in both cameras over the posed frames (Gauss-Newton)."""
+    use = (fitted["marker_index"] >= 0) & np.isfinite(fitted["pose"][tool_frame]).all((1, 2))
+    use &= (fitted["n_markers_used"] >= 3)[tool_frame]
+    marker = fitted["marker_index"][use]
+    pose = fitted["pose"][tool_frame[use]]
+    observed = np.hstack([tool_px_left[use], tool_px_right[use]])
+    model = np.array(model, dtype=float)
+
+    def predict(points):
+        return _project_pair(rig, np.einsum("kij,kj->ki", pose[:, :3, :3], points[marker]) + pose[:, :3, 3])
+
+    step = 1e-6
+    # By hand rather than least_squares per marker: three projections of all points and one 3x3 solve per marker.
+    for _ in range(iterations):
+        predicted = predict(model)
+        residual = observed - predicted
+        jacobian = np.stack([(predict(model + step * np.eye(3)[c]) - predicted) / step for c in range(3)], axis=2)
+        size = np.linalg.norm(residual.reshape(-1, 2, 2), axis=2)
+        weight = np.repeat(np.minimum(1.0, huber_px / np.maximum(size, 1e-12)), 2, axis=1)
+        hessian = np.zeros((len(model), 3, 3))
+        gradient = np.zeros((len(model), 3))
+        np.add.at(hessian, marker, np.einsum("kri,kr,krj->kij", jacobian, weight, jacobian))
+        np.add.at(gradient, marker, np.einsum("kri,kr,kr->ki", jacobian, weight, residual))
+        seen = np.bincount(marker, minlength=len(model)) >= 2
+        model[seen] += np.linalg.solve(hessian[seen], gradient[seen][..., None])[..., 0]
+    return model
 
 
 def _align_pair(previous_rotation, model_pair, observed_pair):
@@ -252,7 +447,8 @@ def _acquire(model, points, tol_mm, near=None):
             continue
         transform = fit_rigid(model[rows], points[cols])
         distance = 0.0 if near is None else float(np.linalg.norm(apply(transform, model.mean(0)) - near))
-        key = (-len(rows), distance)
+        residual = float(np.sqrt(np.mean(np.sum((apply(transform, model[rows]) - points[cols]) ** 2, axis=1))))
+        key = (-len(rows), distance, residual)
         if best_key is None or key < best_key:
             best, best_key = transform, key
     return best
@@ -268,7 +464,12 @@ def track_tool(
     gate_mm: float = 1.0,
     inlier_mm: float = 0.3,
     max_gap: int = 3,
-    start_frame: int = 0,
+    start_frame: int | None = None,
+    rig: StereoRig | None = None,
+    tool_px_left: np.ndarray | None = None,
+    tool_px_right: np.ndarray | None = None,
+    pixel_sigma_px: float = 0.2,
+    rotation_prior_deg: float = 2.0,
 ) -> dict[str, np.ndarray]:
     """Fit the rigid model every frame to whichever of its markers are visible.
 
@@ -292,8 +493,18 @@ def track_tool(
     max_gap : int
         Gaps of at most this many frames between tracked frames are filled by
         interpolating the pose (and flagged); longer gaps stay NaN.
-    start_frame : int
+    start_frame : int, optional
         Frame where tracking starts; earlier frames are tracked backwards.
+        By default the frame where the most markers fit the model best (with
+        few markers seen, or markers evenly spaced along the shaft, a poor
+        start can name them wrongly for as long as they stay in view).
+    rig : StereoRig, optional
+        With ``tool_px_left`` and ``tool_px_right`` (points3d's, one row per
+        ``tool_xyz`` point): each pose is refined by :func:`refine_poses` on
+        the markers' pixels.
+    tool_px_left, tool_px_right : (k, 2) ndarray, optional
+    pixel_sigma_px, rotation_prior_deg : float
+        See :func:`refine_poses`.
 
     Returns
     -------
@@ -306,6 +517,7 @@ def track_tool(
         by each input point, -1 for unmatched (the finite points, in order).
     """
     model = np.asarray(model, dtype=float).reshape(-1, 3)
+    pixels = _check_pixels(tool_xyz, tool_px_left, tool_px_right) if rig is not None else None
     tool_xyz, tool_frame = _check_points(tool_xyz, tool_frame, n_frames)
     motion = np.tile(np.eye(4), (n_frames, 1, 1)) if T_to_first is None else np.asarray(T_to_first, dtype=float)
     pose = np.full((n_frames, 4, 4), np.nan)
@@ -313,6 +525,8 @@ def track_tool(
     marker_index = np.full(len(tool_xyz), -1)
     by_frame = _by_frame(tool_frame, n_frames)
     if len(model) >= 2:
+        if start_frame is None:
+            start_frame = _start_frame(model, tool_xyz, by_frame, tol_mm=inlier_mm)
         order = list(range(start_frame, n_frames)) + list(range(start_frame - 1, -1, -1))
         last = None
         for i in order:
@@ -329,6 +543,9 @@ def track_tool(
             marker_index[points_index[cols]] = rows
             last = i
     tracked = used >= 2
+    if pixels is not None:
+        pose = refine_poses(model, pose, rig, *pixels, tool_frame, marker_index, pixel_sigma_px=pixel_sigma_px,
+                            rotation_prior_deg=rotation_prior_deg)
     filled = np.zeros(n_frames, dtype=bool)
     if tracked.any() and max_gap > 0:
         world = np.where(tracked[:, None, None], motion @ np.where(tracked[:, None, None], pose, np.eye(4)), np.eye(4))
@@ -347,6 +564,23 @@ def track_tool(
             "marker_index": marker_index}
 
 
+def _start_frame(model, tool_xyz, by_frame, *, tol_mm, candidates=30):
+    """Among the frames showing the most points, the one whose acquisition matches most markers, best fitting."""
+    counts = np.array([len(index) for index in by_frame])
+    best, best_key = 0, None
+    for i in np.argsort(-counts, kind="stable")[:candidates]:
+        points = tool_xyz[by_frame[i]]
+        acquired = _acquire(model, points, tol_mm)
+        if acquired is None:
+            continue
+        rows, cols = _associate(apply(acquired, model), points, 2 * tol_mm)
+        residual = np.sqrt(np.mean(np.sum((apply(acquired, model[rows]) - points[cols]) ** 2, axis=1)))
+        key = (-len(rows), residual)
+        if best_key is None or key < best_key:
+            best, best_key = int(i), key
+    return best
+
+
 def _fit_frame(model, points, predicted_pose, *, gate_mm, inlier_mm):
     """One frame's pose: gated association to the prediction, else acquisition from triples."""
     transform, rows, cols = None, np.zeros(0, dtype=int), np.zeros(0, dtype=int)
@@ -356,7 +590,12 @@ def _fit_frame(model, points, predicted_pose, *, gate_mm, inlier_mm):
         near = None if predicted_pose is None else apply(predicted_pose, model.mean(0))
         acquired = _acquire(model, points, inlier_mm, near=near)
         if acquired is not None and (near is None or np.linalg.norm(apply(acquired, model.mean(0)) - near) <= 5 * gate_mm):
-            rows, cols = _associate(apply(acquired, model), points, gate_mm)
+            acquired_rows, acquired_cols = _associate(apply(acquired, model), points, gate_mm)
+            # A triple that fits only by renaming the predicted markers (an unmodelled marker standing in, or the
+            # set turned end for end) must not override a tracked pair.
+            kept = dict(zip(acquired_cols, acquired_rows))
+            if len(rows) < 2 or all(kept.get(c) == r for r, c in zip(rows, cols)):
+                rows, cols = acquired_rows, acquired_cols
     for _ in range(2):
         if len(rows) >= 3:
             transform, inliers = fit_rigid_robust(model[rows], points[cols], inlier_mm=inlier_mm)

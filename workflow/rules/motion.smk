@@ -23,6 +23,7 @@ rule trajectory:
         code=code("tool", "validate"),
         points3d=result("points3d.h5"),
         transforms=result("transforms.h5"),
+        calibration=result("calibration.h5"),
         session_yaml=session_file("session.yaml"),
         left_video=session_file("left_video.avi"),
     output:
