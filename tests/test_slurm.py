@@ -6,6 +6,7 @@ why when they are missing or the daemons do not start.
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 from collections import Counter
@@ -65,10 +66,12 @@ def slurm_run(cluster, demo_subset):
             # No accounting database here: squeue keeps finished jobs for MinJobAge.
             "--slurm-status-command", "squeue",
             "--slurm-init-seconds-before-status-checks", "2",
+            "--seconds-between-status-checks", "2",
             "--slurm-keep-successful-logs",
             "--latency-wait", "5",
         ],
-        cwd=work, env=cluster.env, capture_output=True, text=True, timeout=1500,
+        cwd=work, env={**cluster.env, "SNAKEMAKE_OUTPUT_CACHE": str(work / "slurm_cache")},
+        capture_output=True, text=True, timeout=1500,
     )
     output = done.stdout + done.stderr
     assert done.returncode == 0, output[-4000:] + "\n" + cluster.log_tail()
@@ -156,7 +159,9 @@ def test_outputs_are_those_of_a_local_run(slurm_run):
             *SNAKEMAKE, f"results_local/{COMPARED}/summary.json", "-j2",
             "--configfile", str(work / "demo_subset.yaml"), "--config", f"demo_frames={FRAMES}", "results_dir=results_local",
         ],
-        cwd=work, capture_output=True, text=True, timeout=600,
+        # A cache of its own: the comparison must compute, not fetch.
+        cwd=work, env={**os.environ, "SNAKEMAKE_OUTPUT_CACHE": str(work / "local_cache")},
+        capture_output=True, text=True, timeout=600,
     )
     assert local.returncode == 0, local.stderr[-4000:]
     assert left_video.stat().st_mtime_ns == simulated_at, "the local run simulated the session again"

@@ -10,6 +10,16 @@ rerun-incomplete: true
 printshellcmds: true
 # Network file systems show a job's outputs on the login node late.
 latency-wait: 60
+# As profiles/default: checksums for inputs up to 256 MB, and the cached steps
+# (set SNAKEMAKE_OUTPUT_CACHE to a folder every node sees).
+max-checksum-file-size: 256MB
+cache:
+  - calibration
+  - colour_models
+  - detections
+  - points3d
+  - transforms
+  - trajectory
 
 # runtime in minutes, mem_mb in MB. Every stage is single-threaded (threads: 1).
 # On the 300-frame demo no job's peak RSS exceeds 400 MB and none runs longer

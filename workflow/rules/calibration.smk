@@ -6,7 +6,7 @@ rule calibration:
         code=code("calibration", "validate"),
         validation=result("validation.json"),
         session_yaml=session_file("session.yaml"),
-        calibration=calibration_dir,
+        calibration_images=calibration_images,
     output:
         result("calibration.h5"),
     params:

@@ -78,16 +78,36 @@ def session_file(relative):
     return lambda wildcards: SESSIONS[wildcards.session] / relative
 
 
-def calibration_dir(wildcards):
-    """The session's Calibration folder (Snakemake names it as missing when it is absent)."""
+def _files_below(folder):
+    return sorted(str(path) for path in Path(folder).rglob("*") if path.is_file())
+
+
+def calibration_images(wildcards):
+    """Input function: every file of the session's calibration folders.
+
+    Files, not the folder: Snakemake checksums and caches files, and a folder
+    as input would not see an image replaced in place. A simulated session's
+    files are made with its session.yaml, which stands for them."""
     folder = SESSIONS[wildcards.session]
     if wildcards.session in DEMO_SESSIONS:
-        return folder / "Calibration"
+        return [str(folder / "session.yaml")]
     try:
-        left, _ = tremor_io.calibration_folders(folder)
+        left, right = tremor_io.calibration_folders(folder)
     except tremor_io.InputError:
-        return folder / "Calibration"
-    return left.parent
+        return [str(folder / "Calibration")]  # reported missing by Snakemake
+    return _files_below(left) + _files_below(right)
+
+
+def marker_annotations(wildcards):
+    """Input function: every file under the session's Color_Markers folder (see calibration_images)."""
+    folder = SESSIONS[wildcards.session] / "Color_Markers"
+    if wildcards.session in DEMO_SESSIONS:
+        return [str(folder.parent / "session.yaml")]
+    return _files_below(folder) or [str(folder)]
+
+
+def color_markers_dir(wildcards):
+    return str(SESSIONS[wildcards.session] / "Color_Markers")
 
 
 def result(name):

@@ -5,10 +5,11 @@ rule colour_models:
     input:
         code=code("colour"),
         validation=result("validation.json"),
-        color_markers=session_file("Color_Markers"),
+        marker_annotations=marker_annotations,
     output:
         result("markers.h5"),
     params:
+        color_markers=color_markers_dir,
         colour=config["colour"],
     log:
         log("colour_models"),
@@ -22,7 +23,7 @@ rule colour_figure:
     input:
         code=code("plots"),
         markers=result("markers.h5"),
-        color_markers=session_file("Color_Markers"),
+        marker_annotations=marker_annotations,
     output:
         report(
             result("figures/colour_models.png"),
@@ -31,6 +32,7 @@ rule colour_figure:
             subcategory="{session}",
         ),
     params:
+        color_markers=color_markers_dir,
         detection=config["detection"],
     log:
         log("colour_figure"),

@@ -7,8 +7,8 @@ rule validate_session:
         session_yaml=session_file("session.yaml"),
         left_video=session_file("left_video.avi"),
         right_video=session_file("right_video.avi"),
-        calibration=calibration_dir,
-        color_markers=session_file("Color_Markers"),
+        calibration_images=calibration_images,
+        marker_annotations=marker_annotations,
     output:
         result("validation.json"),
     params:
