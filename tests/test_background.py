@@ -57,8 +57,14 @@ def _blob_group(frames, xy) -> dict[str, np.ndarray]:
             "score": np.full(len(frames), 0.9)}
 
 
-def synthetic_session(seed: int = 0, noise_px: float = 0.1, n_frames: int = N_FRAMES, bump_mm: float = 1.0) -> dict:
-    """Detections and truth of a moving microscope over the holder and a tremoring tool."""
+def synthetic_session(seed: int = 0, noise_px: float = 0.1, n_frames: int = N_FRAMES, bump_mm: float = 1.0,
+                      always_hidden: int = 0) -> dict:
+    """Detections and truth of a moving microscope over the holder and a tremoring tool.
+
+    ``always_hidden`` markers are hidden in both cameras in every frame (the
+    instrument sweeping over the holder, a new pair every 10 frames), so that
+    no frame shows them all.
+    """
     rng = np.random.default_rng(seed)
     rig = microscope_rig()
     markers = holder_markers()
@@ -81,6 +87,9 @@ def synthetic_session(seed: int = 0, noise_px: float = 0.1, n_frames: int = N_FR
         start, marker = rng.integers(15, n_frames), rng.integers(m)
         for side in visible:
             visible[side][start:start + rng.integers(3, 25), marker] = False
+    for frame in range(n_frames):
+        for side in visible:
+            visible[side][frame, (frame // 10 + np.arange(always_hidden)) % m] = False
     for frame in (f for f in SPARSE_FRAMES if f < n_frames):
         keep = rng.choice(m, 2, replace=False)
         for side in visible:
@@ -251,3 +260,41 @@ def test_locate_markers_writes_points3d(session, tmp_path: Path):
     data, attrs = io.read_h5(tmp_path / "points3d.h5")
     assert attrs["session"] == "synthetic" and data["background"].shape == (N_FRAMES, 15, 3)
     assert data["tool_xyz"].shape == (len(points["tool_frame"]), 3)
+
+
+def test_template_from_frames_that_each_miss_markers():
+    """No frame shows all 15 markers: the template is chained from frames that show most of them."""
+    occluded = synthetic_session(seed=3, n_frames=100, always_hidden=2)
+    shown = occluded["visible"]["left"] & occluded["visible"]["right"]
+    assert shown.sum(1).max() == 13
+    template, info = background.build_template(occluded["rig"], occluded["detections"], 15)
+    order, _ = _marker_order(template, occluded["markers"])
+    reference = info["reference_frame"]
+    error = np.linalg.norm(template - occluded["truth"][reference][order], axis=1)
+    assert np.median(error) < 0.03 and error.max() < 0.1
+    # Each marker is found in the frames that show it, and only there.
+    seen_truth = shown[info["frames_used"]][:, order].mean(0)
+    assert np.abs(info["seen_fraction"] - seen_truth).max() <= 0.05 and (seen_truth < 1).all()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = background.fit_background(occluded["rig"], occluded["detections"], template)
+    ok = result["background_fit_ok"]
+    # Left unfitted: frames with fewer than 3 markers, or with all of them in one row, in both cameras.
+    assert ok.mean() > 0.8
+    fitted = np.linalg.norm(result["background_fitted"][ok] - occluded["truth"][ok][:, order], axis=2)
+    assert np.max(fitted) < 0.15 and np.median(fitted) < 0.05
+    # The markers' count is still checked against what the frames agree on, both ways.
+    with pytest.raises(io.InputError, match=r"16 background markers expected.* only 15 rigidly consistent"):
+        background.build_template(occluded["rig"], occluded["detections"], 16)
+    with pytest.raises(io.InputError, match=r"14 background markers expected.* 15 rigidly consistent"):
+        background.build_template(occluded["rig"], occluded["detections"], 14)
+
+
+def test_template_from_reference_view(session):
+    """The template images' markers start the layout; the template keeps their coordinates and order."""
+    view = session["truth"][0]
+    reference_px = session["rig"].project(view, "left"), session["rig"].project(view, "right")
+    template, info = background.build_template(session["rig"], session["detections"], 15, reference_px=reference_px)
+    assert info["reference_frame"] == -1
+    order, _ = _marker_order(template, session["markers"])
+    assert np.median(np.linalg.norm(template - view[order], axis=1)) < 0.03

@@ -92,9 +92,6 @@ def test_adjacent_marker_distances(session):
     assert error.mean() <= 0.03
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "detector: the template is averaged from blobs 0.07 mm (median, 3D) off; hidden markers land 0.057 mm median, "
-    "0.103 mm max from the visible markers' fit"))
 def test_hidden_markers_follow_the_visible_fit(session):
     ok, truth, order, points = session["ok"], session["truth"], session["order"], session["points"]
     hidden = (truth["background_visible_left"][:, order] < 0.01) & (truth["background_visible_right"][:, order] < 0.01)

@@ -1,7 +1,7 @@
 """The rigid background template: built from the video, fitted in every frame.
 
 The template is the 3D layout of the ``marker_count`` background markers,
-(m, 3) mm in the left-camera coordinates of the first good frame; marker ``i``
+(m, 3) mm in the left-camera coordinates of a reference frame; marker ``i``
 keeps index ``i`` for the whole session. In every frame its pose is tracked
 from the previous frame (association of predicted projections to blobs in
 each camera, Kabsch, Gauss-Newton on the reprojection error), or found afresh
@@ -17,6 +17,7 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from sklearn.cluster import DBSCAN
 
 from tremor import io, rigid, stereo
 from tremor.calibration import StereoRig
@@ -262,6 +263,60 @@ def _stereo_points(rig, left: _FrameBlobs, right: _FrameBlobs, frame: int, max_e
     return stereo.triangulate(rig, left.und[sl][pairs[:, 0]], right.und[sr][pairs[:, 1]], undistorted=True)
 
 
+def _all_stereo_points(rig, left: _FrameBlobs, right: _FrameBlobs, max_epipolar_px: float, depth_mm: float,
+                       depth_gate_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_stereo_points` of every frame in one vectorised call: (k, 3) mm and the (n_frames + 1,) row starts."""
+    n_frames = len(left.start) - 1
+    frame_left = np.repeat(np.arange(n_frames), np.diff(left.start))
+    frame_right = np.repeat(np.arange(n_frames), np.diff(right.start))
+    pairs = stereo.match_epipolar(rig, left.und, right.und, left_frame=frame_left, right_frame=frame_right,
+                                  max_epipolar_px=max_epipolar_px, undistorted=True, depth_mm=depth_mm,
+                                  depth_gate_mm=depth_gate_mm)
+    points = stereo.triangulate(rig, left.und[pairs[:, 0]], right.und[pairs[:, 1]], undistorted=True)
+    return points, np.searchsorted(frame_left[pairs[:, 0]], np.arange(n_frames + 1))
+
+
+def _in_a_row(xyz: np.ndarray, spread_mm: float) -> bool:
+    """Whether points (n, 3) lie within ``spread_mm`` (RMS) of one line.
+
+    Markers in one row leave a rigid pose free to turn about the row, and
+    match the template shifted along it.
+    """
+    centred = xyz - xyz.mean(0)
+    return len(xyz) < 3 or np.linalg.svd(centred, compute_uv=False)[1] < spread_mm * np.sqrt(len(xyz))
+
+
+def _track_layout(layout: np.ndarray, points: np.ndarray, pose: np.ndarray, *, gate_mm: float,
+                  tolerance_mm: float, min_matches: int):
+    """Pose of the layout in one frame from a predicted pose: association, Kabsch.
+
+    When most associated points lie off the prediction, the layout is first
+    posed robustly and associated again within ``tolerance_mm``.
+
+    Returns (pose, assigned (c,) point index per layout marker, -1 for none), or None.
+    """
+    predicted = rigid.apply(pose, layout)
+    assigned = _associate(predicted, points, gate_mm)
+    hit = assigned >= 0
+    if hit.sum() < min_matches:
+        return None
+    far = np.linalg.norm(predicted - points[np.maximum(assigned, 0)], axis=1) > tolerance_mm
+    if (hit & ~far).sum() >= max(min_matches, 0.5 * hit.sum()):
+        # The prediction holds: the few points off it are displaced blobs or strays near hidden markers.
+        assigned[far] = -1
+        hit = assigned >= 0
+    else:
+        # Moved: pose the layout robustly, then associate tightly.
+        pose, inliers = rigid.fit_rigid_robust(layout[hit], points[assigned[hit]], inlier_mm=tolerance_mm)
+        if not np.isfinite(pose).all() or inliers.sum() < min_matches:
+            return None
+        assigned = _associate(rigid.apply(pose, layout), points, tolerance_mm)
+        hit = assigned >= 0
+    if hit.sum() < min_matches or _in_a_row(layout[hit], 2 * tolerance_mm):
+        return None
+    return rigid.fit_rigid(layout[hit], points[assigned[hit]]), assigned
+
+
 def build_template(
     rig: StereoRig,
     detections: Mapping[str, Any],
@@ -273,18 +328,28 @@ def build_template(
     tolerance_mm: float = 0.5,
     depth_mm: float | None = None,
     depth_gate_mm: float = 12.0,
-    reference_tries: int = 3,
+    track_gate_mm: float = 1.5,
+    min_matches: int = 4,
+    min_spacing_mm: float = 2.5,
+    min_seen_fraction: float = 0.1,
     kind: str = "background",
 ) -> tuple[np.ndarray, dict[str, Any]]:
-    """The background markers' 3D layout, from the frames that show them all.
+    """The background markers' 3D layout, from frames that each show some of them.
 
-    The first frame with at least ``marker_count`` stereo pairs gives a
-    provisional layout; up to ``max_frames`` such frames spread over the
-    video are put into correspondence with it (:func:`correspond_rigid`);
-    the ``marker_count`` points matched most often are the markers (a
-    spurious blob is not rigidly consistent across frames), and their
-    positions are averaged over the frames after rigid alignment
-    (two rounds of generalised Procrustes).
+    No frame needs to show every marker. The frame with the most stereo
+    pairs is the reference: its triangulated points are the layout, in its
+    left-camera coordinates. The layout is tracked from there frame to frame
+    in both directions (:func:`_track_reference`: predicted at the previous
+    frame's pose, associated within ``track_gate_mm``, Kabsch; RANSAC by
+    :func:`correspond_rigid` only when tracking fails). Up to ``max_frames``
+    tracked frames, spread over the video, are brought into the layout's
+    coordinates, so every frame adds the markers it shows, hidden in the
+    reference or not; their points are clustered (DBSCAN, radius
+    ``tolerance_mm``, three points at least) and the ``marker_count``
+    clusters seen in most frames are the markers (a
+    spurious blob is not rigidly consistent across frames). Their template
+    position is the per-marker median after two rounds of generalised
+    Procrustes.
 
     Parameters
     ----------
@@ -294,12 +359,11 @@ def build_template(
     marker_count : int
         Background markers on the rigid object.
     reference_px : (left (m, 2), right (m, 2)), optional
-        Distorted pixels of the markers in one stereo view showing all of
-        them (e.g. the blobs of template_left.png / template_right.png, in
-        full-frame coordinates); used as the provisional layout instead of the
-        first good video frame.
+        Distorted pixels of the markers in one stereo view (e.g. the blobs of
+        template_left.png / template_right.png, in full-frame coordinates);
+        they start the layout instead of the reference frame's points.
     max_frames : int
-        Good frames averaged at most.
+        Tracked frames, spread over the video, clustered and averaged at most.
     max_epipolar_px, tolerance_mm : float
         Stereo matching gate (px) and rigid-consistency tolerance (mm).
     depth_mm : float, optional
@@ -309,89 +373,159 @@ def build_template(
         Stereo pairs farther than this from ``depth_mm`` are not considered,
         mm (half the holder's plausible depth extent plus the microscope's
         motion in depth).
-    reference_tries : int
-        Good frames tried in turn as the provisional layout.
+    track_gate_mm : float
+        Largest distance of a point from its predicted marker between frames,
+        mm (the microscope's motion between frames; under half the markers'
+        spacing).
+    min_matches : int
+        Fewer layout markers matched: the frame is not tracked (twice as
+        many for a fresh start by RANSAC).
+    min_spacing_mm : float
+        A cluster this close to one seen more often is that marker's blob,
+        displaced while the marker was partly hidden, mm (under the markers'
+        spacing).
+    min_seen_fraction : float
+        A marker must be seen in at least this fraction of the frames used
+        (the instrument may hide it in the others); and only
+        ``marker_count`` clusters may be.
 
     Returns
     -------
     template : (marker_count, 3) ndarray
         mm, left-camera coordinates of the reference frame.
     info : dict
-        ``reference_frame`` (-1 for ``reference_px``), ``frames_used`` (list),
-        ``rms_mm`` (scatter of the aligned frames about the template),
-        ``depth_mm`` (the depth gate's centre).
+        ``reference_frame`` (-1 for ``reference_px``), ``frames_used`` (list,
+        the frames clustered and averaged), ``frames_tracked`` (int),
+        ``seen_fraction`` (marker_count,) fraction of the frames used that
+        show each marker, ``rms_mm`` (scatter of the aligned frames about the
+        template), ``depth_mm`` (the depth gate's centre), ``start_pose``
+        (4, 4) template -> first tracked frame, a prediction for
+        :func:`fit_background`.
 
     Raises
     ------
     io.InputError
-        When no frame (nor the reference view) shows all markers in both
-        cameras, or the frames disagree.
+        When no frame shows ``min_matches`` markers (not all in one row) in
+        both cameras, or not exactly ``marker_count`` rigidly consistent
+        markers are seen in ``min_seen_fraction`` of the frames used.
     """
     n_frames = frame_count(detections)
     left = _FrameBlobs(rig, detections, "left", kind, n_frames)
     right = _FrameBlobs(rig, detections, "right", kind, n_frames)
-    # A frame can show all markers only if both cameras have enough blobs.
-    possible = np.flatnonzero((np.diff(left.start) >= marker_count) & (np.diff(right.start) >= marker_count))
     if depth_mm is None:
         depth_mm = background_depth(rig, left, right, depth_gate_mm=depth_gate_mm, max_epipolar_px=max_epipolar_px)
-    good, clouds = [], []
-    best_count, best_frame = 0, -1
-    for frame in possible:
-        points = _stereo_points(rig, left, right, frame, max_epipolar_px, depth_mm, depth_gate_mm)
-        if len(points) > best_count:
-            best_count, best_frame = len(points), int(frame)
-        if len(points) >= marker_count:
-            good.append(int(frame))
-            clouds.append(points)
+    points, start = _all_stereo_points(rig, left, right, max_epipolar_px, depth_mm, depth_gate_mm)
+    counts = np.diff(start)
+    best_frame = int(np.argmax(counts)) if n_frames else -1
+    best_count = int(counts[best_frame]) if n_frames else 0
+    seen = f"at most {best_count} (frame {best_frame})" if best_count else "none"
+    if best_count < max(min_matches, 3):
+        raise io.InputError(
+            f"detections: no frame shows {max(min_matches, 3)} or more background markers in both cameras "
+            f"(stereo pairs seen: {seen}); check the background colour model and background.marker_count")
+
+    reference_frame, pose = best_frame, np.eye(4)
+    layout = points[start[best_frame]:start[best_frame + 1]]
     if reference_px is not None:
-        references = [(stereo.triangulate(rig, *reference_px), -1)]
-    elif clouds:
-        # The least cluttered good frames among the first few are the cleanest references; the next is
-        # tried when a partly hidden marker makes one disagree with the other frames.
-        order = np.argsort([len(c) for c in clouds[:10]], kind="stable")[:reference_tries]
-        references = [(clouds[i], good[i]) for i in order]
-    else:
-        seen = f"at most {best_count} (frame {best_frame})" if best_frame >= 0 else "none"
+        reference_frame, layout = -1, stereo.triangulate(rig, *reference_px)
+        pose, _ = correspond_rigid(layout, points[start[best_frame]:start[best_frame + 1]], tolerance_mm=tolerance_mm)
+        if not np.isfinite(pose).all():
+            raise io.InputError(
+                f"the template images' {len(layout)} background markers are not found rigidly in frame {best_frame} "
+                f"({best_count} stereo pairs); check Color_Markers/Background/template_left.png and template_right.png")
+    poses = _track_reference(layout, points, start, best_frame, pose, gate_mm=track_gate_mm,
+                             tolerance_mm=tolerance_mm, min_matches=min_matches)
+    tracked = np.array(sorted(poses), dtype=int)
+    if len(tracked) == 0:
         raise io.InputError(
-            f"detections: no frame shows all {marker_count} background markers in both cameras "
-            f"(stereo pairs seen: {seen}); provide Color_Markers/Background/template_left.png and "
-            "template_right.png, or check background.marker_count in session.yaml"
-        )
-    chosen = np.unique(np.linspace(0, len(clouds) - 1, min(max_frames, len(clouds))).round().astype(int)) \
-        if clouds else np.zeros(0, int)
-    if reference_px is not None and len(references[0][0]) == marker_count and len(chosen) == 0:
-        return references[0][0], {"reference_frame": -1, "frames_used": [], "rms_mm": float("nan"),
-                                  "depth_mm": float(depth_mm)}
-    for provisional, reference_frame in references:
-        aligned = np.full((len(chosen), len(provisional), 3), np.nan)
-        for row, index in enumerate(chosen):
-            pose, assigned = correspond_rigid(provisional, clouds[index], tolerance_mm=tolerance_mm)
-            if np.isfinite(pose).all():
-                hit = assigned >= 0
-                aligned[row, hit] = rigid.apply(np.linalg.inv(pose), clouds[index][assigned[hit]])
-        hits = np.isfinite(aligned[:, :, 0]).sum(0)
-        markers = np.sort(np.argsort(-hits, kind="stable")[:marker_count])
-        if len(provisional) >= marker_count and hits[markers].min() >= max(1, 0.5 * len(chosen)):
-            break
-    else:
+            f"detections: the background markers cannot be tracked from frame {best_frame} ({best_count} stereo "
+            f"pairs): fewer than {min_matches} of them, or all in one row, in every frame")
+    used = tracked[np.unique(np.linspace(0, len(tracked) - 1, min(max_frames, len(tracked))).round().astype(int))]
+    frame_of = np.concatenate([np.full(counts[f], f) for f in used])
+    cloud = np.concatenate([rigid.apply(np.linalg.inv(poses[f]), points[start[f]:start[f + 1]]) for f in used])
+    # Density clustering: a marker's points pile up over the frames, a partly hidden marker's displaced
+    # centres trail off its pile, a spurious blob lands somewhere new each time.
+    label = DBSCAN(eps=tolerance_mm, min_samples=3).fit_predict(cloud)
+    clusters = np.unique(label[label >= 0])
+    support = np.array([len(np.unique(frame_of[label == c])) for c in clusters]) / len(used)
+    centre = np.array([np.median(cloud[label == c], axis=0) for c in clusters]).reshape(-1, 3)
+    kept = []
+    for c in np.argsort(-support, kind="stable"):
+        # A pile this close to a better-seen one is that marker's blob, displaced while partly hidden.
+        if all(np.linalg.norm(centre[c] - centre[k]) > min_spacing_mm for k in kept):
+            kept.append(c)
+    ranked, fraction, centre = clusters[kept], support[kept], centre[kept]
+    if len(ranked) < marker_count or fraction[marker_count - 1] < min_seen_fraction:
+        consistent = int((fraction >= min_seen_fraction).sum())
+        none_whole = f"; no frame shows all {marker_count} in both cameras (stereo pairs seen: {seen})" \
+            if best_count < marker_count else ""
         raise io.InputError(
-            f"detections: the {len(chosen)} frames that show {marker_count} or more background blobs in both "
-            f"cameras do not agree on one rigid layout of {marker_count} markers; check "
-            "background.marker_count in session.yaml or provide the template images"
-        )
-    template = provisional[markers]
-    frames = aligned[:, markers]
+            f"detections: {marker_count} background markers expected (background.marker_count in session.yaml), "
+            f"but over {len(used)} frames only {consistent} rigidly consistent markers are seen in "
+            f"{min_seen_fraction:.0%} of them or more (most seen: "
+            f"{', '.join(f'{v:.0%}' for v in fraction[:marker_count + 1])}){none_whole}; check "
+            "background.marker_count or provide Color_Markers/Background/template_left.png and template_right.png")
+    if len(ranked) > marker_count and fraction[marker_count] >= min_seen_fraction:
+        raise io.InputError(
+            f"detections: {marker_count} background markers expected (background.marker_count in session.yaml), "
+            f"but over {len(used)} frames {int((fraction >= min_seen_fraction).sum())} rigidly consistent markers "
+            f"are seen in {min_seen_fraction:.0%} of them or more (most seen: "
+            f"{', '.join(f'{v:.0%}' for v in fraction[:marker_count + 1])}); check background.marker_count")
+    order = np.argsort(np.linalg.norm(centre[:marker_count] - layout.mean(0), axis=1), kind="stable")
+    markers, template = ranked[:marker_count][order], centre[:marker_count][order]
+    frames = np.full((len(used), marker_count, 3), np.nan)
+    row = np.searchsorted(used, frame_of)
+    for column, c in enumerate(markers):
+        # Nearest first, so that of two blobs of one marker in one frame the nearer is kept.
+        member = np.flatnonzero(label == c)
+        member = member[np.argsort(-np.linalg.norm(cloud[member] - template[column], axis=1))]
+        frames[row[member], column] = cloud[member]
     for _ in range(2):
-        for row in np.flatnonzero(np.isfinite(frames[:, :, 0]).sum(1) >= 3):
-            pose, _ = rigid.fit_rigid_robust(frames[row], template, inlier_mm=0.5 * tolerance_mm)
-            frames[row] = rigid.apply(pose, frames[row])
+        for r in np.flatnonzero(np.isfinite(frames[:, :, 0]).sum(1) >= 3):
+            pose, _ = rigid.fit_rigid_robust(frames[r], template, inlier_mm=0.5 * tolerance_mm)
+            frames[r] = rigid.apply(pose, frames[r])
         # The median: a partly hidden marker's blob centre, off by up to a marker radius, is an outlier.
         template = np.nanmedian(frames, axis=0)
     residual = np.linalg.norm(frames - template, axis=2)
     rms = float(np.sqrt(np.nanmean(residual ** 2)))
-    used = [good[i] for i in chosen[np.isfinite(frames[:, :, 0]).sum(1) >= 3]]
-    return template, {"reference_frame": reference_frame, "frames_used": used, "rms_mm": rms,
-                      "depth_mm": float(depth_mm)}
+    # The template stays in the layout's coordinates up to the Procrustes rounds' small drift.
+    start_pose = poses[tracked[0]] @ rigid.fit_rigid(template, centre[:marker_count][order])
+    return template, {"reference_frame": reference_frame, "frames_used": used.tolist(),
+                      "frames_tracked": len(tracked), "seen_fraction": fraction[:marker_count][order],
+                      "rms_mm": rms, "depth_mm": float(depth_mm), "start_pose": start_pose}
+
+
+def _track_reference(layout, points, start, reference, pose, *, gate_mm, tolerance_mm, min_matches):
+    """Pose of the reference layout in every frame it can be tracked to, from ``reference`` both ways.
+
+    Each frame starts from the previous frame's pose; only when that fails
+    (a bump beyond the gate, or a stretch of frames with too few markers)
+    is the pose found afresh by :func:`correspond_rigid`.
+
+    Returns
+    -------
+    dict
+        Frame -> (4, 4) layout -> frame pose.
+    """
+    n_frames = len(start) - 1
+    poses = {}
+    for frames in (range(reference, n_frames), range(reference - 1, -1, -1)):
+        previous = pose if frames.start == reference else poses.get(reference, pose)
+        for frame in frames:
+            here = points[start[frame]:start[frame + 1]]
+            if len(here) < min_matches:
+                continue
+            result = _track_layout(layout, here, previous, gate_mm=gate_mm, tolerance_mm=tolerance_mm,
+                                   min_matches=min_matches)
+            if result is None and len(here) >= 2 * min_matches:
+                # Without a prediction few markers may match the layout in more than one way: ask for more.
+                fresh, _ = correspond_rigid(layout, here, tolerance_mm=tolerance_mm)
+                if np.isfinite(fresh).all():
+                    result = _track_layout(layout, here, fresh, gate_mm=gate_mm, tolerance_mm=tolerance_mm,
+                                           min_matches=2 * min_matches)
+            if result is not None:
+                previous = poses[frame] = result[0]
+    return poses
 
 
 # ----------------------------------------------------------------- fitting
@@ -405,24 +539,29 @@ def fit_background(
     tight_gate_px: float = 3.0,
     reject_px: float = 1.5,
     min_markers: int = 3,
+    min_markers_fresh: int = 5,
     max_rms_px: float = 1.5,
     gauss_newton_steps: int = 3,
     max_epipolar_px: float = 2.0,
     tolerance_mm: float = 0.5,
     depth_mm: float | None = None,
     depth_gate_mm: float = 12.0,
+    start_pose: np.ndarray | None = None,
     kind: str = "background",
 ) -> dict[str, np.ndarray]:
     """Fit the template in every frame; every marker gets an image position.
 
-    Per frame: predict the pose from the previous fitted frame; assign blobs
+    Per frame: predict the pose from the last fitted frame; assign blobs
     to predicted projections within ``gate_px`` in each camera (Hungarian);
     Kabsch on the markers seen in both cameras (outliers rejected); assign
     again within ``tight_gate_px`` at that pose; Gauss-Newton on the
     reprojection error of every assigned blob in both cameras, dropping
     blobs off by more than ``reject_px``. Without a usable previous pose
-    (frame 0, after a failed frame, or when tracking fails) the pose comes
-    from :func:`correspond_rigid` on the frame's triangulated stereo pairs.
+    (frame 0, or when tracking fails) the pose comes from
+    :func:`correspond_rigid` on the frame's triangulated stereo pairs, taken
+    only when it matches ``min_markers_fresh`` markers or more. A fit whose
+    markers seen in both cameras lie in one row is rejected: it leaves the
+    pose free to turn about the row.
 
     Parameters
     ----------
@@ -439,6 +578,10 @@ def fit_background(
         residual of a blob kept in the fit, px.
     min_markers : int
         Fewer markers seen in both cameras: the frame is not fitted.
+    min_markers_fresh : int
+        Fewer markers matched by a fresh start: the frame is not fitted
+        (without a prediction, three or four markers fit the template in
+        several ways).
     max_rms_px : float
         Larger RMS reprojection error of the fit: the frame is not fitted.
     gauss_newton_steps : int
@@ -447,6 +590,9 @@ def fit_background(
     max_epipolar_px, tolerance_mm, depth_mm, depth_gate_mm
         As :func:`build_template`, for the fresh starts; the depth gate is
         centred on the last fitted frame's holder depth once there is one.
+    start_pose : (4, 4) ndarray, optional
+        Predicted template -> frame 0 pose (``build_template``'s
+        ``info["start_pose"]``), saving the fresh start there.
 
     Returns
     -------
@@ -471,8 +617,8 @@ def fit_background(
     index_right = np.full((n_frames, m), -1)
     cameras = _pinholes(rig)
     settings = dict(tight_gate_px=tight_gate_px, reject_px=reject_px, min_markers=min_markers,
-                    max_rms_px=max_rms_px, steps=gauss_newton_steps)
-    previous = None
+                    max_rms_px=max_rms_px, steps=gauss_newton_steps, spread_mm=2 * tolerance_mm)
+    previous = None if start_pose is None else np.asarray(start_pose, dtype=float)
     if depth_mm is None:
         depth_mm = background_depth(rig, left, right, depth_gate_mm=depth_gate_mm, max_epipolar_px=max_epipolar_px)
     for frame in range(n_frames):
@@ -483,11 +629,11 @@ def fit_background(
             result = _track(rig, cameras, template, previous, obs_left, obs_right, gate_px, **settings)
         if result is None:
             points = _stereo_points(rig, left, right, frame, max_epipolar_px, depth_mm, depth_gate_mm)
-            start, _ = correspond_rigid(template, points, tolerance_mm=tolerance_mm)
-            if np.isfinite(start).all():
+            start, matched = correspond_rigid(template, points, tolerance_mm=tolerance_mm)
+            # Without a prediction a few markers can match the template in several ways: ask for more.
+            if np.isfinite(start).all() and (matched >= 0).sum() >= min_markers_fresh:
                 result = _settle(rig, cameras, template, start, obs_left, obs_right, **settings)
         if result is None:
-            previous = None
             continue
         previous, index_left[frame], index_right[frame], rms[frame] = result
         poses[frame] = previous
@@ -538,12 +684,13 @@ def _track(rig, cameras, template, previous, obs_left, obs_right, gate_px, **set
     both = (a_left >= 0) & (a_right >= 0)
     if both.sum() < min_markers:
         return None
-    offset = np.concatenate([np.linalg.norm(predicted_left - _gather(obs_left, a_left), axis=1),
-                             np.linalg.norm(predicted_right - _gather(obs_right, a_right), axis=1)])
-    if np.nanmax(offset) <= settings["tight_gate_px"]:
-        # Little motion: the tight association at this pose would be the same.
-        return _settle(rig, cameras, template, previous, obs_left, obs_right, assigned=(a_left, a_right),
-                       **settings)
+    far_left = ~(np.linalg.norm(predicted_left - _gather(obs_left, a_left), axis=1) <= settings["tight_gate_px"])
+    far_right = ~(np.linalg.norm(predicted_right - _gather(obs_right, a_right), axis=1) <= settings["tight_gate_px"])
+    if (~far_left & ~far_right).sum() >= max(min_markers, 0.5 * both.sum()):
+        # Little motion: the tight association at this pose would be the same, without the few blobs off it
+        # (displaced by partial occlusion, or strays next to a hidden marker).
+        return _settle(rig, cameras, template, previous, obs_left, obs_right,
+                       assigned=(np.where(far_left, -1, a_left), np.where(far_right, -1, a_right)), **settings)
     xyz = stereo.triangulate(rig, obs_left[a_left[both]], obs_right[a_right[both]], undistorted=True)
     pose, inliers = rigid.fit_rigid_robust(template[both], xyz)
     if not np.isfinite(pose).all() or inliers.sum() < min_markers:
@@ -560,7 +707,7 @@ def _gather(observed: np.ndarray, assigned: np.ndarray) -> np.ndarray:
 
 
 def _settle(rig, cameras, template, pose, obs_left, obs_right, *, tight_gate_px, reject_px, min_markers, max_rms_px,
-            steps, assigned=None):
+            steps, spread_mm, assigned=None):
     """Tight association at ``pose`` (unless ``assigned``), refinement, outlier rejection.
 
     Returns (pose, assigned_left, assigned_right, rms_px), or None with too few markers.
@@ -592,7 +739,7 @@ def _settle(rig, cameras, template, pose, obs_left, obs_right, *, tight_gate_px,
     residuals = np.concatenate([residual_left[a_left >= 0], residual_right[a_right >= 0]])
     both = (a_left >= 0) & (a_right >= 0)
     frame_rms = float(np.sqrt(np.mean(residuals ** 2))) if len(residuals) else np.inf
-    if both.sum() < min_markers or frame_rms > max_rms_px:
+    if both.sum() < min_markers or frame_rms > max_rms_px or _in_a_row(template[both], spread_mm):
         return None
     return pose, a_left, a_right, frame_rms
 
@@ -612,10 +759,13 @@ def locate_markers(
     working_distance_mm: float | None = None,
     refine_triangulation: bool = False,
     template_frames: int = 40,
+    track_gate_mm: float = 1.5,
+    min_seen_fraction: float = 0.1,
     gate_px: float = 25.0,
     tight_gate_px: float = 3.0,
     reject_px: float = 1.5,
     min_markers: int = 3,
+    min_markers_fresh: int = 5,
     max_rms_px: float = 1.5,
     gauss_newton_steps: int = 3,
     tolerance_mm: float = 0.5,
@@ -649,14 +799,18 @@ def locate_markers(
     depth_mm = background_depth(rig, _FrameBlobs(rig, detections, "left", "background", n_frames),
                                 _FrameBlobs(rig, detections, "right", "background", n_frames),
                                 depth_gate_mm=depth_gate_mm, max_epipolar_px=max_epipolar_px)
+    start_pose = None
     if template is None:
-        template, _ = build_template(rig, detections, marker_count, reference_px=reference_px,
-                                     max_frames=template_frames, max_epipolar_px=max_epipolar_px,
-                                     tolerance_mm=tolerance_mm, depth_mm=depth_mm, depth_gate_mm=depth_gate_mm)
+        template, info = build_template(rig, detections, marker_count, reference_px=reference_px,
+                                        max_frames=template_frames, max_epipolar_px=max_epipolar_px,
+                                        tolerance_mm=tolerance_mm, depth_mm=depth_mm, depth_gate_mm=depth_gate_mm,
+                                        track_gate_mm=track_gate_mm, min_seen_fraction=min_seen_fraction)
+        start_pose = info["start_pose"]
     points = fit_background(rig, detections, template, gate_px=gate_px, tight_gate_px=tight_gate_px,
-                            reject_px=reject_px, min_markers=min_markers, max_rms_px=max_rms_px,
-                            gauss_newton_steps=gauss_newton_steps, max_epipolar_px=max_epipolar_px,
-                            tolerance_mm=tolerance_mm, depth_mm=depth_mm, depth_gate_mm=depth_gate_mm)
+                            reject_px=reject_px, min_markers=min_markers, min_markers_fresh=min_markers_fresh,
+                            max_rms_px=max_rms_px, gauss_newton_steps=gauss_newton_steps,
+                            max_epipolar_px=max_epipolar_px, tolerance_mm=tolerance_mm, depth_mm=depth_mm,
+                            depth_gate_mm=depth_gate_mm, start_pose=start_pose)
     points["background_template"] = np.asarray(template, dtype=float)
     tool_left, tool_right = blobs(detections, "left", "tool"), blobs(detections, "right", "tool")
     pairs = stereo.match_epipolar(rig, tool_left["xy"], tool_right["xy"], left_frame=tool_left["frame"],
