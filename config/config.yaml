@@ -49,7 +49,7 @@ stereo:
   refine_triangulation: false     # nonlinear refinement of triangulated points (measured: no gain)
 
 background:
-  template_frames: 40             # frames averaged into the background template
+  template_frames: 40             # tracked frames, spread over the video, clustered into the background template
   gate_px: 25.0                   # search radius around each predicted marker, px
   min_markers: 3                  # fewer markers seen in both cameras: frame not fitted
   max_rms_px: 1.5                 # a fit with a larger reprojection RMS is rejected
