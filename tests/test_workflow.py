@@ -2,12 +2,16 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = [sys.executable, "-m", "snakemake"]
@@ -23,9 +27,9 @@ def _workflow_copy(tmp_path: Path) -> Path:
     return work
 
 
-def _run(work: Path, *args: str) -> subprocess.CompletedProcess:
+def _run(work: Path, *args: str, cache: Path | None = None) -> subprocess.CompletedProcess:
     # A cache of the test's own, so that no test reads or fills the user's.
-    env = {**os.environ, "SNAKEMAKE_OUTPUT_CACHE": str(work / "output_cache")}
+    env = {**os.environ, "SNAKEMAKE_OUTPUT_CACHE": str(cache or work / "output_cache")}
     return subprocess.run([*SNAKEMAKE, *args], cwd=work, env=env, capture_output=True, text=True, timeout=1200)
 
 
@@ -78,3 +82,277 @@ def test_bad_session_yaml_stops_before_any_job(tmp_path):
     assert dry.returncode != 0
     output = dry.stderr + dry.stdout
     assert "session.yaml" in output and "bogus" in output and "square_mm" in output
+
+
+# What each kind of change may rerun, in the rules' own names.
+STUDY_RULES = {"study_table", "report_tables", "study_figures", "study_report", "all"}
+SPECTRUM_AND_AFTER = {"spectrum", "session_figures", "summary"} | STUDY_RULES
+UPSTREAM_OF_DETECTION = {"simulate_session", "validate_session", "calibration", "colour_models"}
+CACHED_RULES = set(yaml.safe_load((REPO / "profiles" / "default" / "config.yaml").read_text())["cache"])
+DEMO = ("--config", "demo_frames=90")
+JOB_HEADER = re.compile(r"^(?:local)?rule (\w+):$")
+
+
+class Job(NamedTuple):
+    rule: str
+    session: str | None
+    outputs: tuple[str, ...]
+
+
+def _planned(output: str) -> list[Job]:
+    """The jobs a dry run lists; session is None for study-wide jobs."""
+    jobs = []
+    for line in output.splitlines():
+        header = JOB_HEADER.match(line)
+        field, _, value = line.strip().partition(": ")
+        if header:
+            jobs.append({"rule": header.group(1), "session": None, "outputs": ()})
+        elif jobs and field == "wildcards":
+            found = re.search(r"\bsession=([^,\s]+)", value)
+            jobs[-1]["session"] = found.group(1) if found else None
+        elif jobs and field == "output":
+            jobs[-1]["outputs"] = tuple(value.split(", "))
+    return [Job(**job) for job in jobs]
+
+
+def _job_stats(output: str) -> Counter:
+    """The "Job stats" table of a dry run, rule -> count (empty when nothing is planned)."""
+    lines = output.splitlines()
+    if "Job stats:" not in lines:
+        return Counter()
+    stats = Counter()
+    for line in lines[lines.index("Job stats:") + 3:]:
+        name, _, count = line.rpartition(" ")
+        if not line.strip() or name.strip() == "total":
+            break
+        stats[name.strip()] = int(count)
+    return stats
+
+
+def _dry(work: Path, *args: str, cache: Path | None = None) -> tuple[subprocess.CompletedProcess, str, Counter]:
+    dry = _run(work, "-n", *args, cache=cache)
+    output = dry.stdout + dry.stderr
+    return dry, output, _job_stats(output)
+
+
+def _tail(output: str) -> str:
+    return output[-3000:]
+
+
+def _sessions(demo_run: Path) -> list[str]:
+    return sorted(p.name for p in (demo_run / "experiments" / "demo").iterdir() if p.is_dir())
+
+
+def _config_with(tmp_path: Path, section: str, key: str, value) -> Path:
+    config = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    assert config[section][key] != value
+    config[section][key] = value
+    path = tmp_path / f"{section}_{key}.yaml"
+    # The file's own key order: reordered keys are a change of their own (see the test below).
+    path.write_text(yaml.safe_dump(config, sort_keys=False))
+    return path
+
+
+class _Restored:
+    """Put back the times (and, for files given, the bytes) of paths a test touches or edits."""
+
+    def __init__(self, paths, contents=()):
+        self.times = {p: (p.stat().st_atime_ns, p.stat().st_mtime_ns) for p in paths}
+        self.contents = {p: p.read_bytes() for p in contents}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        for path, content in self.contents.items():
+            path.write_bytes(content)
+        for path, times in self.times.items():
+            os.utime(path, ns=times)
+
+
+@pytest.mark.slow
+def test_touching_every_input_without_changing_it_plans_nothing(demo_run):
+    touched = sorted(p for top in ("experiments", "config") for p in (demo_run / top).rglob("*") if p.is_file())
+    with _Restored([*touched, *{p.parent for p in touched}]):
+        for path in touched:
+            path.touch()
+        dry, output, stats = _dry(demo_run, *DEMO)
+    assert dry.returncode == 0, _tail(output)
+    causes = sorted({line.strip() for line in output.splitlines()
+                     if line.strip().startswith("reason:") and "updated by another job" not in line})
+    assert not stats, f"touching {len(touched)} unchanged files planned {dict(stats)}; because: {causes}"
+
+
+@pytest.mark.slow
+def test_a_new_spectrum_band_reruns_only_spectrum_and_what_follows(demo_run, tmp_path):
+    config = _config_with(tmp_path, "spectrum", "band_hz", [5.0, 12.0])
+    dry, output, stats = _dry(demo_run, "--configfile", str(config), *DEMO)
+    assert dry.returncode == 0, _tail(output)
+    assert stats["spectrum"] == len(_sessions(demo_run)), f"planned {dict(stats)}"
+    assert set(stats) <= SPECTRUM_AND_AFTER, f"planned {dict(stats)}; upstream: {set(stats) - SPECTRUM_AND_AFTER}"
+
+
+@pytest.mark.slow
+def test_an_equivalent_config_file_plans_nothing(demo_run, tmp_path):
+    config = tmp_path / "sorted.yaml"
+    config.write_text(yaml.safe_dump(yaml.safe_load((REPO / "config" / "config.yaml").read_text()), sort_keys=True))
+    dry, output, stats = _dry(demo_run, "--configfile", str(config), *DEMO)
+    assert dry.returncode == 0, _tail(output)
+    assert not stats, f"the same configuration, keys in another order, planned {dict(stats)}"
+
+
+@pytest.mark.slow
+def test_a_new_detection_threshold_never_reruns_calibration_or_colour_models(demo_run, tmp_path):
+    config = _config_with(tmp_path, "detection", "threshold", 0.55)
+    dry, output, stats = _dry(demo_run, "--configfile", str(config), *DEMO)
+    assert dry.returncode == 0, _tail(output)
+    assert {"detections", "points3d", "transforms", "trajectory", "spectrum", "summary"} <= set(stats), (
+        f"planned {dict(stats)}"
+    )
+    assert stats["detections"] == len(_sessions(demo_run)), f"planned {dict(stats)}"
+    assert not set(stats) & UPSTREAM_OF_DETECTION, f"planned {dict(stats)}"
+
+
+@pytest.mark.slow
+def test_editing_the_spectrum_module_reruns_only_spectrum_and_what_follows(demo_run):
+    module = demo_run / "src" / "tremor" / "spectrum.py"
+    with _Restored([module], contents=[module]):
+        module.write_text(module.read_text() + "# an edit that changes the file's content\n")
+        dry, output, stats = _dry(demo_run, *DEMO)
+    assert dry.returncode == 0, _tail(output)
+    assert stats["spectrum"] == len(_sessions(demo_run)), f"planned {dict(stats)}"
+    assert set(stats) <= SPECTRUM_AND_AFTER, f"planned {dict(stats)}; upstream: {set(stats) - SPECTRUM_AND_AFTER}"
+
+
+@pytest.mark.slow
+def test_a_new_session_folder_plans_only_its_own_jobs_and_the_study(demo_run):
+    experiments = demo_run / "experiments"
+    source = _sessions(demo_run)[0]
+    shutil.copytree(experiments / "demo" / source, experiments / "S09_added")
+    shutil.copy2(experiments / "demo" / f"{source}.truth.h5", experiments / "S09_added.truth.h5")
+    try:
+        dry, output, stats = _dry(demo_run, *DEMO)
+    finally:
+        shutil.rmtree(experiments / "S09_added")
+        (experiments / "S09_added.truth.h5").unlink()
+    planned = _planned(output)
+    foreign = sorted({(job.rule, job.session) for job in planned
+                      if job.session not in (None, "S09_added") or (job.session is None and job.rule not in STUDY_RULES)})
+    assert not foreign, f"jobs of other sessions planned: {foreign}; all: {dict(stats)}"
+    assert set(stats.values()) == {1}, f"one job per rule expected, planned {dict(stats)}"
+    assert {"calibration", "detections", "spectrum", "summary", "study_table", "study_report"} <= set(stats), (
+        f"planned {dict(stats)}"
+    )
+    assert dry.returncode == 0, f"planned {dict(stats)}, then: {_tail(output)}"
+
+
+PAIR_TARGETS = [f"results/{s}/{name}" for s in "AB" for name in ("calibration.h5", "markers.h5")]
+
+
+def _computed_once(output: str, name: str) -> str | None:
+    """None when exactly one of A, B computed results/<s>/name and the other was served from the cache."""
+    computed = [s for s in "AB" if f"Moving output file results/{s}/{name} to cache." in output]
+    fetched = [s for s in "AB" if f"output file results/{s}/{name} from cache." in output]
+    if len(computed) == 1 and set(computed) | set(fetched) == {"A", "B"}:
+        return None
+    return f"{name}: computed for {computed}, served from the cache for {fetched}"
+
+
+@pytest.fixture(scope="module")
+def calibration_pair(tmp_path_factory, demo_run):
+    """Calibration and colour models only, for two user sessions that are byte-identical copies of one demo session."""
+    work = _workflow_copy(tmp_path_factory.mktemp("pair"))
+    source = demo_run / "experiments" / "demo" / _sessions(demo_run)[0]
+    for name in ("A", "B"):
+        shutil.copytree(source, work / "experiments" / name)
+    done = _run(work, *PAIR_TARGETS, "-j1", "--config", "demo=false")
+    return work, done
+
+
+@pytest.mark.slow
+def test_identical_calibration_folders_are_calibrated_once(calibration_pair):
+    work, done = calibration_pair
+    output = done.stdout + done.stderr
+    assert done.returncode == 0, _tail(output)
+    assert _computed_once(output, "calibration.h5") is None, _computed_once(output, "calibration.h5")
+    assert all((work / "results" / s / "calibration.h5").exists() for s in "AB")
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured: 'Moving output file results/A/markers.h5 to cache.' and the same for B: colour_models "
+    "ran twice; its params.color_markers is the folder's path, and params are part of the cache key",
+)
+def test_identical_color_markers_folders_are_modelled_once(calibration_pair):
+    work, done = calibration_pair
+    output = done.stdout + done.stderr
+    assert done.returncode == 0, _tail(output)
+    assert _computed_once(output, "markers.h5") is None, _computed_once(output, "markers.h5")
+
+
+@pytest.mark.slow
+def test_touching_a_user_session_reruns_nothing(calibration_pair):
+    work, done = calibration_pair
+    assert done.returncode == 0, _tail(done.stdout + done.stderr)
+    touched = sorted(p for p in (work / "experiments" / "A").rglob("*") if p.is_file())
+    with _Restored([*touched, *{p.parent for p in touched}]):
+        for path in touched:
+            path.touch()
+        dry, output, stats = _dry(work, "results/A/calibration.h5", "--config", "demo=false")
+    assert dry.returncode == 0, _tail(output)
+    assert not stats, f"touching {len(touched)} unchanged files of a user session planned {dict(stats)}"
+
+
+def _cache_plan(work: Path, cache: Path, targets) -> tuple[str, list, list]:
+    dry, output, _ = _dry(work, *targets, "--config", "demo=false", cache=cache)
+    assert dry.returncode == 0, _tail(output)
+    planned = _planned(output)
+    # What Snakemake 9 prints in a dry run for a job it will fetch instead of run.
+    fetched = set(re.findall(r"Output file (\S+) will be obtained from global between-workflow cache", output))
+    computed = [(job.rule, job.session) for job in planned if job.rule in CACHED_RULES and not set(job.outputs) <= fetched]
+    return output, [(job.rule, job.session) for job in planned], computed
+
+
+@pytest.mark.slow
+def test_a_fresh_copy_on_a_filled_cache_recomputes_no_cached_step(calibration_pair, tmp_path):
+    filled, done = calibration_pair
+    assert done.returncode == 0, _tail(done.stdout + done.stderr)
+    work = _workflow_copy(tmp_path)
+    for name in ("A", "B"):
+        shutil.copytree(filled / "experiments" / name, work / "experiments" / name)
+    output, planned, computed = _cache_plan(work, filled / "output_cache", PAIR_TARGETS)
+    assert not computed, f"recomputed despite the cache: {computed}; planned {planned}"
+    assert {rule for rule, _ in planned} <= {"validate_session", "calibration", "colour_models"}, f"planned {planned}"
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured: C's calibration 'will be written to' the cache, not obtained from it: its cache key "
+    "includes validate_session's (C's videos and Color_Markers, via validation.json) and the whole session.yaml",
+)
+def test_a_session_sharing_only_its_calibration_folder_gets_it_from_the_cache(calibration_pair, demo_run, tmp_path):
+    filled, done = calibration_pair
+    assert done.returncode == 0, _tail(done.stdout + done.stderr)
+    # Another session recorded the same day: its own videos, markers and condition, the same board.
+    work = _workflow_copy(tmp_path)
+    other = work / "experiments" / "C"
+    shutil.copytree(demo_run / "experiments" / "demo" / _sessions(demo_run)[-1], other)
+    shutil.rmtree(other / "Calibration")
+    shutil.copytree(filled / "experiments" / "A" / "Calibration", other / "Calibration")
+    meta = yaml.safe_load((other / "session.yaml").read_text())
+    meta["checkerboard"] = yaml.safe_load((filled / "experiments" / "A" / "session.yaml").read_text())["checkerboard"]
+    (other / "session.yaml").write_text(yaml.safe_dump(meta))
+    output, planned, computed = _cache_plan(work, filled / "output_cache", ["results/C/calibration.h5"])
+    assert not computed, f"calibration recomputed for a Calibration folder already in the cache: {computed}"
+
+
+@pytest.mark.slow
+def test_a_moved_project_plans_nothing(demo_run, tmp_path):
+    moved = tmp_path / "moved"
+    # The cached results are links into the demo's cache, which stays where it is.
+    shutil.copytree(demo_run, moved, symlinks=True, ignore=shutil.ignore_patterns("output_cache"))
+    dry, output, stats = _dry(moved, *DEMO, cache=demo_run / "output_cache")
+    assert dry.returncode == 0, _tail(output)
+    assert not stats, f"a moved project planned {dict(stats)}"

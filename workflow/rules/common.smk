@@ -1,6 +1,7 @@
 # Session discovery, configuration checks and input functions.
 
 import ast
+import json
 import os
 from pathlib import Path
 
@@ -11,6 +12,12 @@ from tremor import validate as session_check
 
 
 validate(config, workflow.source_path("../schemas/config.schema.yaml"))
+
+# Snakemake compares params with their key order: the same settings written in
+# another order must not rerun anything.
+_sorted_config = json.loads(json.dumps(config, sort_keys=True))
+config.clear()
+config.update(_sorted_config)
 
 EXPERIMENTS = Path(config["experiments_dir"])
 RESULTS = Path(config["results_dir"])
@@ -188,4 +195,5 @@ def code(*modules):
         if name not in needed:
             needed.add(name)
             todo.extend(_imported_modules(name))
-    return sorted(str(PACKAGE / f"{name}.py") for name in needed)
+    # Relative, so that a moved or re-cloned project plans nothing new.
+    return sorted(os.path.relpath(PACKAGE / f"{name}.py") for name in needed)

@@ -36,7 +36,7 @@ rule study_report:
     output:
         REPORT,
     params:
-        snakefile=workflow.main_snakefile,
+        snakefile=os.path.relpath(workflow.main_snakefile),
         config=config,
     log:
         str(RESULTS / "logs" / "study" / "report.log"),
