@@ -279,11 +279,6 @@ def test_identical_calibration_folders_are_calibrated_once(calibration_pair):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="measured: 'Moving output file results/A/markers.h5 to cache.' and the same for B: colour_models "
-    "ran twice; its params.color_markers is the folder's path, and params are part of the cache key",
-)
 def test_identical_color_markers_folders_are_modelled_once(calibration_pair):
     work, done = calibration_pair
     output = done.stdout + done.stderr
@@ -327,11 +322,6 @@ def test_a_fresh_copy_on_a_filled_cache_recomputes_no_cached_step(calibration_pa
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="measured: C's calibration 'will be written to' the cache, not obtained from it: its cache key "
-    "includes validate_session's (C's videos and Color_Markers, via validation.json) and the whole session.yaml",
-)
 def test_a_session_sharing_only_its_calibration_folder_gets_it_from_the_cache(calibration_pair, demo_run, tmp_path):
     filled, done = calibration_pair
     assert done.returncode == 0, _tail(done.stdout + done.stderr)

@@ -4,13 +4,11 @@
 rule calibration:
     input:
         code=code("calibration", "validate"),
-        validation=result("validation.json"),
-        session_yaml=session_file("session.yaml"),
         calibration_images=calibration_images,
     output:
         result("calibration.h5"),
     params:
-        session_defaults=config["session_defaults"],
+        board=session_board,
         calibration=config["calibration"],
     log:
         log("calibration"),

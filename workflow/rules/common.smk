@@ -65,11 +65,12 @@ if not SESSIONS:
 
 # session.yaml is checked before any job runs; simulated sessions do not
 # exist yet at this point and are checked by the first job that reads them.
+SESSION_META = {}
 _problems = []
 for name, folder in SESSIONS.items():
     if name not in DEMO_SESSIONS:
         try:
-            session_check.load_session(folder, config["session_defaults"])
+            SESSION_META[name] = session_check.load_session(folder, config["session_defaults"])
         except tremor_io.InputError as error:
             _problems.append(str(error))
 if _problems:
@@ -111,6 +112,12 @@ def marker_annotations(wildcards):
     if wildcards.session in DEMO_SESSIONS:
         return [str(folder.parent / "session.yaml")]
     return _files_below(folder) or [str(folder)]
+
+
+def session_board(wildcards):
+    """Param: the session's checkerboard, or None for a simulated one (its session.yaml says)."""
+    meta = SESSION_META.get(wildcards.session)
+    return None if meta is None else meta["checkerboard"]
 
 
 def color_markers_dir(wildcards):

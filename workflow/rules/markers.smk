@@ -4,12 +4,10 @@
 rule colour_models:
     input:
         code=code("colour"),
-        validation=result("validation.json"),
         marker_annotations=marker_annotations,
     output:
         result("markers.h5"),
     params:
-        color_markers=color_markers_dir,
         colour=config["colour"],
     log:
         log("colour_models"),

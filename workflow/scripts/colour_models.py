@@ -1,5 +1,14 @@
+from pathlib import Path
+
 from tremor import colour, io
 
 io.log_to(snakemake.log[0])
-models = colour.fit_marker_models(snakemake.params.color_markers, **snakemake.params.colour)
+# The folder comes from the input files, not a param, so that sessions with the
+# same annotations share one cache entry.
+first = Path(snakemake.input.marker_annotations[0])
+if first.name == "session.yaml":  # a simulated session: its annotations are made with it
+    color_markers = first.parent / "Color_Markers"
+else:
+    color_markers = next(folder for folder in first.parents if folder.name == "Color_Markers")
+models = colour.fit_marker_models(color_markers, **snakemake.params.colour)
 colour.write_markers(snakemake.output[0], models, session=snakemake.wildcards.session, params=snakemake.params.colour)
