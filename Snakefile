@@ -36,6 +36,7 @@ include: "workflow/rules/common.smk"
 
 wildcard_constraints:
     session="[^/]+",
+    chunk="[0-9]{4}",
 
 
 

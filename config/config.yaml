@@ -19,6 +19,11 @@ demo_sessions:
   - {session: S02_manual, condition: manual, subject: S02, seed: 21}
   - {session: S02_robot, condition: robot, subject: S02, seed: 22}
 
+# The per-frame stage runs in jobs of this many frames (1800: a minute at
+# 30 fps), so that a long recording spreads over cores and cluster nodes.
+# The joined detections are the same whatever the size.
+chunk_frames: 1800
+
 # Study-wide defaults for session.yaml keys; a session's own file wins.
 session_defaults: {}
 

@@ -113,6 +113,42 @@ def test_write_detections(tmp_path, models):
     assert datasets["n_frames"] == 2
 
 
+def _same(a, b, path=""):
+    if isinstance(a, dict):
+        assert set(a) == set(b), path
+        for key in a:
+            _same(a[key], b[key], f"{path}/{key}")
+    else:
+        assert np.array_equal(np.asarray(a), np.asarray(b)), path
+
+
+def test_chunks_merge_to_the_whole_video_bit_for_bit(tmp_path, models, caplog):
+    frames = [scene((i, 0))[0] for i in range(7)]
+    left = write_video(tmp_path / "left.avi", frames)
+    right = write_video(tmp_path / "right.avi", frames)
+    whole = detection.detect_video(left, right, models)
+    ranges = [(3, 5), (0, 3), (5, None)]
+    chunks = [detection.detect_video(left, right, models, start=start, stop=stop, check_found=False)
+              for start, stop in ranges]
+    # Through the files the workflow passes between the chunk jobs and the merge.
+    paths = [detection.write_detections(tmp_path / f"chunk{i}.h5", chunk, session="s", params={})
+             for i, chunk in enumerate(chunks)]
+    merged = detection.merge_detections([io.read_h5(path)[0] for path in paths], left, right)
+    _same(whole, merged)
+    with pytest.raises(io.InputError, match=r"left.avi: detection chunks do not join: one ends at frame 3, the next starts at 5"):
+        detection.merge_detections([chunks[1], chunks[2]], left, right)
+
+
+def test_a_chunk_without_background_is_fine_but_a_video_without_is_not(tmp_path, models):
+    blank = [disc_scene(BLUE, [])[0] for _ in range(4)]
+    left = write_video(tmp_path / "left.avi", blank)
+    right = write_video(tmp_path / "right.avi", blank)
+    chunks = [detection.detect_video(left, right, models, start=start, stop=stop, check_found=False)
+              for start, stop in ((0, 2), (2, None))]
+    with pytest.raises(io.InputError, match=r"left.avi: no background marker found in any of frames 0\.\.3"):
+        detection.merge_detections(chunks, left, right)
+
+
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
     simulate = pytest.importorskip("tremor.simulate")

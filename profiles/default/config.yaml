@@ -12,6 +12,7 @@ max-checksum-file-size: 256MB
 cache:
   - calibration
   - colour_models
+  - detection_chunk
   - detections
   - points3d
   - transforms

@@ -16,6 +16,7 @@ max-checksum-file-size: 256MB
 cache:
   - calibration
   - colour_models
+  - detection_chunk
   - detections
   - points3d
   - transforms
@@ -47,9 +48,12 @@ set-resources:
   colour_figure:
     mem_mb: 2000
     runtime: 15
-  detections:               # decodes both videos frame by frame
-    mem_mb: 4000
-    runtime: 240
+  detection_chunk:          # decodes chunk_frames frames of both videos
+    mem_mb: 2000
+    runtime: 60
+  detections:               # joins a session's chunks
+    mem_mb: 2000
+    runtime: 15
   points3d:                 # stereo matching and the background fit, per frame
     mem_mb: 4000
     runtime: 120

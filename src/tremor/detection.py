@@ -266,6 +266,7 @@ def detect_video(
     stop: int | None = None,
     image_size: tuple[int, int] | None = None,
     progress_every: float = 0.1,
+    check_found: bool = True,
     **params: Any,
 ) -> dict[str, Any]:
     """Detect every marker kind in every frame of both videos, one frame at a time.
@@ -282,6 +283,9 @@ def detect_video(
         The annotated images' size; frames of another size are an error.
     progress_every : float
         Fraction of the frames between progress lines in the log.
+    check_found : bool
+        Raise when no background marker is found (see Raises). A chunk of a
+        long video passes False: :func:`merge_detections` checks the whole.
     params
         Passed to :func:`detect_blobs`.
 
@@ -346,17 +350,75 @@ def detect_video(
                 parts = [blobs[name] for _, blobs in found[camera][kind]]
                 group[name] = np.concatenate(parts) if parts else np.zeros(0)
             result[camera][kind] = group
-            if n_frames and not len(group["frame"]):
-                message = f"{videos[camera]}: no {kind} marker found in any of frames {start}..{stop - 1}"
-                if kind == "background":
-                    raise io.InputError(message + " (check the Background colour annotations)")
-                log.warning(message)
         result[f"failed_frames_{camera}"] = np.array(failed[camera], np.int64)
     result["n_frames"] = n_frames
     result["start"] = start
     result["n_frames_video_left"] = counts["left"]
     result["n_frames_video_right"] = counts["right"]
+    if check_found:
+        _check_found(result, videos)
     return result
+
+
+def _check_found(detections: Mapping[str, Any], videos: Mapping[str, Path]) -> None:
+    first, last = detections["start"], detections["start"] + detections["n_frames"] - 1
+    if not detections["n_frames"]:
+        return
+    for camera in CAMERAS:
+        for kind, group in detections[camera].items():
+            if not len(group["frame"]):
+                message = f"{videos[camera]}: no {kind} marker found in any of frames {first}..{last}"
+                if kind == "background":
+                    raise io.InputError(message + " (check the Background colour annotations)")
+                log.warning(message)
+
+
+def merge_detections(chunks: list[Mapping[str, Any]], left_video: str | Path, right_video: str | Path) -> dict[str, Any]:
+    """Join the detections of consecutive frame ranges into those of the whole range.
+
+    Parameters
+    ----------
+    chunks : list of mapping
+        :func:`detect_video` results (with ``check_found=False``) of
+        consecutive ranges, in any order.
+    left_video, right_video : path-like
+        The videos, named in the messages.
+
+    Returns
+    -------
+    dict
+        As :func:`detect_video` over the union of the ranges: the same arrays,
+        bit for bit, as one call over the whole range.
+
+    Raises
+    ------
+    InputError
+        The ranges leave a gap or overlap, or no background marker is found in
+        any frame of a video.
+    """
+    videos = {"left": Path(left_video), "right": Path(right_video)}
+    chunks = sorted(chunks, key=lambda chunk: int(chunk["start"]))
+    for before, after in zip(chunks, chunks[1:]):
+        if int(before["start"]) + int(before["n_frames"]) != int(after["start"]):
+            raise io.InputError(
+                f"{videos['left']}: detection chunks do not join: one ends at frame "
+                f"{int(before['start']) + int(before['n_frames'])}, the next starts at {int(after['start'])}"
+            )
+    merged: dict[str, Any] = {}
+    for camera in CAMERAS:
+        merged[camera] = {
+            kind: {field: np.concatenate([chunk[camera][kind][field] for chunk in chunks])
+                   for field in ("frame", *BLOB_FIELDS)}
+            for kind in chunks[0][camera]
+        }
+        merged[f"failed_frames_{camera}"] = np.concatenate(
+            [np.asarray(chunk[f"failed_frames_{camera}"], np.int64) for chunk in chunks])
+    merged["n_frames"] = sum(int(chunk["n_frames"]) for chunk in chunks)
+    merged["start"] = int(chunks[0]["start"])
+    merged["n_frames_video_left"] = chunks[0]["n_frames_video_left"]
+    merged["n_frames_video_right"] = chunks[0]["n_frames_video_right"]
+    _check_found(merged, videos)
+    return merged
 
 
 def write_detections(path: str | Path, detections: Mapping[str, Any], *, session: str, params: Mapping[str, Any]) -> Path:

@@ -1,7 +1,9 @@
 # Session discovery, configuration checks and input functions.
 
 import ast
+import functools
 import json
+import math
 import os
 from pathlib import Path
 
@@ -122,6 +124,37 @@ def session_board(wildcards):
 
 def color_markers_dir(wildcards):
     return str(SESSIONS[wildcards.session] / "Color_Markers")
+
+
+@functools.cache
+def session_frames(session):
+    """Frames in a session's videos (the shorter one), or None when a video cannot be read yet."""
+    if session in DEMO_SESSIONS:
+        return config["demo_frames"]
+    try:
+        return min(tremor_io.video_info(SESSIONS[session] / name)["n_frames"]
+                   for name in ("left_video.avi", "right_video.avi"))
+    except tremor_io.InputError:
+        return None  # the validation job reports it by name
+
+
+def _chunk_count(session):
+    frames = session_frames(session)
+    return 1 if frames is None else max(1, math.ceil(frames / config["chunk_frames"]))
+
+
+def detection_chunks(wildcards):
+    """Input function: the per-frame stage of a session in chunks of chunk_frames frames."""
+    pattern = result("chunks/detections_{chunk}.h5")
+    return [pattern.format(session=wildcards.session, chunk=f"{index:04d}")
+            for index in range(_chunk_count(wildcards.session))]
+
+
+def chunk_frames(wildcards):
+    """Param: the frame range [start, stop) of one chunk; the last one reads to the video's end."""
+    index, size = int(wildcards.chunk), config["chunk_frames"]
+    last = index == _chunk_count(wildcards.session) - 1
+    return {"start": index * size, "stop": None if last else (index + 1) * size}
 
 
 def result(name):

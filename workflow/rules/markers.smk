@@ -39,11 +39,30 @@ rule colour_figure:
         "../scripts/colour_figure.py"
 
 
-rule detections:
+rule detection_chunk:
     input:
         code=code("detection"),
         validation=result("validation.json"),
         markers=result("markers.h5"),
+        left_video=session_file("left_video.avi"),
+        right_video=session_file("right_video.avi"),
+    output:
+        result("chunks/detections_{chunk}.h5"),
+    params:
+        frames=chunk_frames,
+        detection=config["detection"],
+    log:
+        log("detections_{chunk}"),
+    threads: 1
+    cache: "omit-software"
+    script:
+        "../scripts/detection_chunk.py"
+
+
+rule detections:
+    input:
+        code=code("detection"),
+        chunks=detection_chunks,
         left_video=session_file("left_video.avi"),
         right_video=session_file("right_video.avi"),
     output:

@@ -2,7 +2,7 @@ $schema: "https://json-schema.org/draft/2020-12/schema"
 description: Study configuration (config/config.yaml and --config overrides)
 type: object
 additionalProperties: false
-required: [experiments_dir, results_dir, demo, demo_sessions, demo_frames, session_defaults,
+required: [experiments_dir, results_dir, demo, demo_sessions, demo_frames, chunk_frames, session_defaults,
   calibration, colour, detection, stereo, background, bundle, trajectory, spectrum, figures]
 properties:
   experiments_dir:
@@ -30,6 +30,10 @@ properties:
         condition: {enum: [manual, robot]}
         subject: {type: string}
         seed: {type: integer, minimum: 0}
+  chunk_frames:
+    type: integer
+    minimum: 30
+    description: frames per job of the per-frame stage (detection); a long video becomes several jobs
   session_defaults:
     type: object
     description: study-wide defaults for session.yaml keys; a session's own file wins
