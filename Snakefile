@@ -31,6 +31,7 @@ envvars:
 configfile: "config/config.yaml"
 
 
+include: "workflow/rules/locks.smk"
 include: "workflow/rules/common.smk"
 
 

@@ -4,12 +4,15 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 from typing import NamedTuple
 
+import h5py
 import pytest
 import yaml
 
@@ -346,3 +349,45 @@ def test_a_moved_project_plans_nothing(demo_run, tmp_path):
     dry, output, stats = _dry(moved, *DEMO, cache=demo_run / "output_cache")
     assert dry.returncode == 0, _tail(output)
     assert not stats, f"a moved project planned {dict(stats)}"
+
+
+def _datasets(path: Path) -> dict[str, tuple]:
+    """Every dataset of an HDF5 file: name -> (dtype, shape, bytes)."""
+    found = {}
+    with h5py.File(path, "r") as h5:
+        h5.visititems(lambda name, item: found.__setitem__(name, (item.dtype.str, item.shape, item[()].tobytes()))
+                      if isinstance(item, h5py.Dataset) else None)
+    return found
+
+
+def _h5_results(work: Path) -> dict[str, Path]:
+    return {str(p.relative_to(work)): p for p in (work / "results").rglob("*.h5") if "chunks" not in p.parts}
+
+
+@pytest.mark.slow
+def test_a_run_killed_in_the_per_frame_stage_resumes_to_bit_identical_results(demo_run, tmp_path):
+    # Smaller chunks than the reference run's single one: the resumed, chunked run must agree bit for bit with an
+    # independent unchunked run (determinism, and chunking that changes nothing).
+    work = _workflow_copy(tmp_path)
+    args = ["-j2", "--config", "demo_frames=90", "chunk_frames=30"]
+    env = {**os.environ, "SNAKEMAKE_OUTPUT_CACHE": str(work / "output_cache")}
+    run = subprocess.Popen([*SNAKEMAKE, *args], cwd=work, env=env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL, start_new_session=True)
+    chunks = work / "results"
+    try:
+        while run.poll() is None and not any(chunks.glob("*/chunks/detections_*.h5")):
+            time.sleep(0.2)
+    finally:
+        # Like a machine going down: Snakemake and every job it started, at once.
+        os.killpg(run.pid, signal.SIGKILL)
+        run.wait()
+    assert run.returncode == -signal.SIGKILL, "the run ended before the per-frame stage: nothing was killed"
+    assert not all((work / "results" / s / "detections.h5").exists() for s in _sessions(demo_run))
+    for path in _h5_results(work).values():
+        _datasets(path)  # every HDF5 file a later job could read opens whole
+    resumed = _run(work, *args)
+    assert resumed.returncode == 0, _tail(resumed.stdout + resumed.stderr)
+    expected, got = _h5_results(demo_run), _h5_results(work)
+    assert sorted(got) == sorted(expected)
+    differing = [name for name in expected if _datasets(expected[name]) != _datasets(got[name])]
+    assert not differing, f"datasets differ from the uninterrupted run in {differing}"
