@@ -63,8 +63,8 @@ bundle:
   window: 500                     # frames solved together (memory only: with the shared structure fixed, frames are independent)
   structure_frames: 150           # frames spread over the video that estimate the background structure
   loss: soft_l1                   # robust loss of scipy.optimize.least_squares
-  f_scale_px: 1.0                 # scale of the robust loss, px
-  outlier_px: 3.0                 # observations further than this from the fit are dropped
+  f_scale_px: 0.1                 # scale of the robust loss, px: about the detector's centre noise (0.04-0.14 px)
+  outlier_px: 0.5                 # observations further than this from the fit are dropped, px (a partly hidden dot's centre)
   inlier_mm: 0.3                  # initial transforms: markers within this are inliers
 
 trajectory:

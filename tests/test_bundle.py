@@ -67,8 +67,8 @@ def triangulate(rig: StereoRig, px_left: np.ndarray, px_right: np.ndarray) -> np
 
 
 def background_scene(n_frames: int = 300, *, seed: int = 1, T_true: np.ndarray | None = None,
-                     markers_first: np.ndarray | None = None) -> dict:
-    """Observed background: 0.1 px noise, occlusions, wrong blobs, frames with only two markers."""
+                     markers_first: np.ndarray | None = None, noise_px: float = 0.1) -> dict:
+    """Observed background: ``noise_px`` noise, occlusions, wrong blobs, frames with only two markers."""
     rng = np.random.default_rng(seed)
     rig = microscope_rig()
     T_true = microscope_motion(n_frames, seed) if T_true is None else T_true
@@ -80,7 +80,7 @@ def background_scene(n_frames: int = 300, *, seed: int = 1, T_true: np.ndarray |
     px, observed = {}, {}
     for side in ("left", "right"):
         observed[side] = rng.random((n_frames, n_markers)) > 0.1
-        noise = np.where(observed[side][..., None], 0.1, 0.4)  # template predictions are coarser
+        noise = np.where(observed[side][..., None], noise_px, 4 * noise_px)  # template predictions are coarser
         px[side] = px_true[side] + rng.normal(size=px_true[side].shape) * noise
         wrong = observed[side] & (rng.random((n_frames, n_markers)) < 0.01)
         px[side][wrong] += rng.uniform(5, 20, (wrong.sum(), 2)) * rng.choice([-1, 1], (wrong.sum(), 2))
@@ -173,6 +173,19 @@ def test_bundle_adjustment_recovers_the_microscope_motion(scene):
     assert np.median(residual[good]) < np.median(residual0[good])
     structure_error = np.linalg.norm(result["structure"] - scene["markers_first"], axis=1)
     assert np.median(structure_error) <= 0.03
+
+
+def test_a_coarser_rig_keeps_its_observations():
+    # A pixel of scatter, as on the lab's worn calibration prints: the loss scale and the outlier limit follow it.
+    data = background_scene(120, seed=3, noise_px=1.0)
+    result = bundle.compensate(data["rig"], data["background"], data["px_left"], data["px_right"],
+                               data["observed_left"], data["observed_right"])
+    position, _ = _working_area_errors(data, result["T_to_first"])
+    position0, _ = _working_area_errors(data, result["T_initial"])
+    print(f"\n1 px noise: working-area error median bundle {np.median(position):.4f} mm, initial "
+          f"{np.median(position0):.4f} mm, reprojection rms median {np.nanmedian(result['reprojection_rms_px']):.2f} px")
+    assert not result["interpolated"].any()
+    assert np.median(position) < np.median(position0)
 
 
 def test_sparse_frames_are_flagged_and_interpolated(scene):

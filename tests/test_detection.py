@@ -182,8 +182,10 @@ def test_simulated_background_recall_and_false(simulated):
         assert recall >= 0.99 and false < 0.01, (camera, simulated[camera, "background"])
 
 
-@pytest.mark.xfail(strict=True, reason="measured (60 frames, seeds 1-3, both conditions): tool recall 97.8-100 %, "
-                   "misses are 8-11 px slivers of dots 50-60 % visible on the shaft's silhouette")
+@pytest.mark.xfail(strict=True, reason="measured (60 frames, seeds 1-3, both conditions): tool recall 95.9-100 %, "
+                   "false 0-0.55 %; all 17 misses are dots 50-66 % visible seen edge-on (facing 0.01-0.19): 16 "
+                   "with a blob region of 0-11 px under the colour model's area_min (6.5-11.5 px, 0.25 x the "
+                   "smallest annotated dot), one whose coarse candidate is a single downsampled pixel")
 def test_simulated_tool_recall_and_false(simulated):
     for camera in ("left", "right"):
         recall, false, _ = simulated[camera, "tool"]
@@ -195,11 +197,37 @@ def test_simulated_background_centre_error(simulated):
         assert simulated[camera, "background"][2] <= 0.15, (camera, simulated)
 
 
-@pytest.mark.xfail(strict=True, reason="measured (60 frames, seeds 1-3): tool median 0.20-0.25 px against tool_blob_px; "
-                   "fully visible dots 0.1-0.15, part-hidden slivers 0.25-0.4 (chroma blur across a 4 px wide blob)")
 def test_simulated_tool_centre_error(simulated):
     for camera in ("left", "right"):
         assert simulated[camera, "tool"][2] <= 0.15, (camera, simulated)
+
+
+def straddling_discs(centres, radius=6.0, supersample=8):
+    """Green discs drawn by area coverage across the grey/pink edge of the disc scene, blurred like a lens."""
+    image, _ = disc_scene(GREEN, [])
+    height, width = image.shape[:2]
+    yy, xx = np.mgrid[:height * supersample, :width * supersample]
+    cover = np.zeros((height, width), np.float32)
+    for x, y in centres:
+        fine = np.hypot((xx + 0.5) / supersample - 0.5 - x, (yy + 0.5) / supersample - 0.5 - y) <= radius
+        cover += fine.reshape(height, supersample, width, supersample).mean(axis=(1, 3))
+    mixed = image * (1 - cover[..., None]) + np.array(GREEN, np.float32) * cover[..., None]
+    return np.clip(cv2.GaussianBlur(mixed.astype(np.float32), (0, 0), 0.8) + 0.5, 0, 255).astype(np.uint8)
+
+
+def test_centre_of_a_marker_on_two_backgrounds(models):
+    """The posterior of an edge pixel depends on what the marker's colour mixes with; its coverage does not."""
+    rng = np.random.default_rng(1)
+    centres = np.array([(160 + rng.uniform(-4, 4), y + rng.uniform(-0.5, 0.5)) for y in (30, 70, 110, 150, 190)])
+    image = straddling_discs(centres)
+    errors = {}
+    for name, source in (("colour", image), ("posterior", colour.probability_image(models["tool"], image))):
+        blobs = detection.detect_blobs(models["tool"], source)
+        found = np.column_stack([blobs["x"], blobs["y"]])
+        assert len(found) == len(centres), name
+        errors[name] = np.linalg.norm(found[None] - centres[:, None], axis=2).min(axis=1)
+    assert errors["colour"].max() < 0.15, errors
+    assert errors["posterior"].mean() > 2 * errors["colour"].mean(), errors
 
 
 def test_striped_marker_grows_into_one_blob(models):

@@ -20,19 +20,32 @@ detection = pytest.importorskip("tremor.detection")
 colour = pytest.importorskip("tremor.colour")
 
 N_FRAMES = 90
+N_STATIC = 120
 SEED = 1
 FPS = 30.0
 
-# What limits the instrument today (measured on this session, poses and model fitted on the pixels):
-# the truth centroid is that of all 5 markers but one is never seen in both cameras, so even the true
-# centroid of the 4 seen ones is 0.109 mm RMS from it after one rigid alignment (the tool rolls -71..40 deg);
-# and the detected tool blob centres scatter 0.1-0.6 px about the truth blobs (most for oblique markers).
+# What limits the instrument today (measured on this session, poses and model fitted on the pixels, each marker
+# weighed by its own scatter): the truth centroid is that of all 5 markers but one is never seen in both cameras, so
+# even a perfect fit of the 4 seen ones is far from it after one rigid alignment (the tool rolls -71..40 deg); and
+# the detected tool blob centres scatter 0.1-1.5 px about the truth blobs (most for oblique markers).
 TOOL_MODEL_FAILS = (
     "tool: model of 4 of 5 markers (one is never seen in both cameras, and the true centroid of the other 4 is "
-    "itself 0.109 mm RMS from tool_centroid after alignment); measured RMSE 0.148 mm after alignment (0.514 "
-    "unaligned), 0.083 mm against the true centroid of its own 4 markers; band RMS 0.075 vs true 0.058 mm (on the "
-    "truth blob centres the same fit gives 0.064 mm: the detected tool blob centres are the limit); matched points, "
-    "none of them the second instrument's, up to 0.548 mm from their marker (triangulation depth error)")
+    "itself 0.109 mm RMS from tool_centroid after alignment); measured RMSE 0.144 mm after alignment (0.495 "
+    "unaligned), 0.072 mm against the true centroid of its own 4 markers (0.039 mm on the truth blob centres: the "
+    "detected tool blob centres are the limit); band RMS 0.070 vs true 0.058 mm; matched points, none of them the "
+    "second instrument's, up to 0.58 mm from their marker (triangulation depth error)")
+
+# Issue 6: a motionless instrument under the moving microscope should show <= 0.01 mm in the tremor band. The floor
+# is the depth noise of the tool markers' triangulation (the true transforms give the same) and it is the detector's:
+# on the truth blob centres the same fit gives 0.003 mm.
+STATIC_FLOOR_FAILS = (
+    "tool markers' depth noise: measured stabilised band RMS [0.0016 0.0028 0.0172] mm per axis ([0.0016 0.0029 "
+    "0.0177] with the true transforms, [0.0182 0.0198 0.0281] without compensation); 0.0027 mm z on the truth blob "
+    "centres (240-frame session, seed 1). Bound at 0.1 px centre noise: disparity 0.14 px -> ~0.074 mm depth per "
+    "marker at 185 mm, /sqrt(4) markers seen, *sqrt(8/15) band -> ~0.027 mm. Detected centres scatter 0.04-0.06 px "
+    "on the dots facing the cameras, 0.1-0.4 px on oblique ones; weighing each marker by its own scatter gives "
+    "0.017-0.020 mm z, the best linear weighting of the markers' own depth errors ~0.012 mm. 0.01 mm needs ~0.03 px "
+    "centres")
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +70,39 @@ def session(tmp_path_factory):
         track = tool.track_tool(model, points["tool_xyz"], points["tool_frame"], N_FRAMES, T_to_first=T, **pixels)
         path = tool.trajectory(track, T, FPS)
     return {"truth": truth, "points": points, "motion": motion, "model": model, "track": track, "path": path}
+
+
+def _run_tool(rig, points, n_frames, marker_count, T):
+    pixels = dict(rig=rig, tool_px_left=points["tool_px_left"], tool_px_right=points["tool_px_right"])
+    model = tool.learn_tool_model(points["tool_xyz"], points["tool_frame"], n_frames, marker_count=marker_count,
+                                  T_to_first=T, **pixels)
+    track = tool.track_tool(model, points["tool_xyz"], points["tool_frame"], n_frames, T_to_first=T, **pixels)
+    return model, track
+
+
+@pytest.fixture(scope="module")
+def static_session(tmp_path_factory):
+    """A motionless instrument under the moving microscope (issue 6): whatever the trajectory shows is noise."""
+    out = tmp_path_factory.mktemp("static")
+    session_dir, truth_path = simulate.simulate_session(out, "static", seed=SEED, n_frames=N_STATIC,
+                                                        static_tool=True)
+    truth, _ = io.read_h5(truth_path)
+    rig = StereoRig.from_h5(truth_path)
+    models = colour.fit_marker_models(session_dir / "Color_Markers")
+    detections = detection.detect_video(session_dir / "left_video.avi", session_dir / "right_video.avi", models)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        points = background.locate_markers(rig, detections, truth["background_markers"].shape[0])
+        motion = bundle.compensate(rig, points["background"], points["background_px_left"],
+                                   points["background_px_right"], points["background_observed_left"],
+                                   points["background_observed_right"], session="static")
+        T = motion["T_to_first"]
+        model, track = _run_tool(rig, points, N_STATIC, truth["tool_markers_body"].shape[0], T)
+        path = tool.trajectory(track, T, FPS)
+        raw = tool.trajectory(track, np.tile(np.eye(4), (N_STATIC, 1, 1)), FPS)
+        _, true_track = _run_tool(rig, points, N_STATIC, truth["tool_markers_body"].shape[0], truth["T_to_first"])
+        true_T = tool.trajectory(true_track, truth["T_to_first"], FPS)
+    return {"truth": truth, "model": model, "path": path, "raw": raw, "true_T": true_T}
 
 
 def _working_area_errors(truth, T):
@@ -108,10 +154,6 @@ def test_bundle_adjustment_beats_the_initial_transforms(session):
     assert np.median(residual[good]) < np.median(residual0[good])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "detector: background blob centres 0.11-0.18 px from the truth blobs; measured 0.10-0.37 deg median on "
-    "rendered sessions (about 0.23 deg of it one common offset: frame 0's own detection noise sets the session's "
-    "axes). The same bundle on the truth blob centres gives 0.009-0.012 deg"))
 def test_rotation_error(session):
     truth, motion = session["truth"], session["motion"]
     good = ~motion["interpolated"]
@@ -176,3 +218,27 @@ def test_second_instrument_does_not_pull_the_fit(session):
     print(f"\nmatched points: {matched.sum()}, largest distance to a true marker of the first instrument "
           f"{own.max():.3f} mm")
     assert own.max() <= 0.5
+
+
+def _static_floor(static_session):
+    path = static_session["path"]
+    tracked = path["tracked"]
+    floor = _band_rms(path["xyz"], tracked)
+    raw = _band_rms(static_session["raw"]["xyz"], tracked)
+    true_T = _band_rms(static_session["true_T"]["xyz"], static_session["true_T"]["tracked"])
+    print(f"\nmotionless instrument, 4-12 Hz band RMS per axis: stabilised {np.round(floor, 4)} mm, with the true "
+          f"transforms {np.round(true_T, 4)} mm, without compensation {np.round(raw, 4)} mm; model of "
+          f"{len(static_session['model'])} markers, tracked {tracked.mean():.3f}")
+    return floor, raw, tracked
+
+
+def test_stabilisation_lowers_the_noise_floor(static_session):
+    floor, raw, tracked = _static_floor(static_session)
+    assert tracked.mean() >= 0.95
+    assert np.linalg.norm(floor) < np.linalg.norm(raw)
+
+
+@pytest.mark.xfail(strict=True, reason=STATIC_FLOOR_FAILS)
+def test_noise_floor_of_a_motionless_instrument(static_session):
+    floor, _, _ = _static_floor(static_session)
+    assert (floor <= 0.01).all()

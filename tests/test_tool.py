@@ -202,23 +202,29 @@ def test_longest_track_reproduces_the_original(moving):
     assert (old["n_markers_used"][on] == 1).all()
 
 
-@pytest.mark.xfail(reason="z is limited by the tool markers' own triangulation noise (0.1 px -> ~0.075 mm depth "
-                          "per marker): measured about 0.032 mm with or without compensation", strict=False)
+def _band_rms_per_axis(xyz, n=250):
+    """Per-axis RMS (mm) of the 4-12 Hz band of the first n frames, gaps at the mean, filter edges cut."""
+    sos = butter(4, [4.0, 12.0], btype="bandpass", fs=FPS, output="sos")
+    segment = xyz[:n]
+    segment = np.where(np.isfinite(segment), segment, np.nanmean(segment, 0))
+    return np.sqrt(np.mean(sosfiltfilt(sos, segment - segment.mean(0), axis=0)[20:-20] ** 2, axis=0))
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 6 target 0.01 mm is below the physics bound: 0.1 px centre noise -> 0.14 px disparity -> ~0.074 mm depth "
+    "per marker at 185 mm, /sqrt(5) markers, *sqrt(8/15) band -> ~0.024 mm (more when markers hide). Measured "
+    "stabilised [0.0042 0.0085 0.0273] mm per axis, z being the depth noise (without compensation [0.0183 0.0089 "
+    "0.0276])"))
 def test_noise_floor_motionless_instrument(moving):
     data = tool_scene(moving=False)
     T = moving["motion"]["T_to_first"]  # same microscope motion and background
-    model = tool.learn_tool_model(data["tool_xyz"], data["tool_frame"], N_FRAMES, T_to_first=T, marker_count=5)
-    track = tool.track_tool(model, data["tool_xyz"], data["tool_frame"], N_FRAMES, T_to_first=T)
-    xyz = tool.trajectory(track, T, FPS)["xyz"]
-    sos = butter(4, [4.0, 12.0], btype="bandpass", fs=FPS, output="sos")
-    segment = xyz[:250]
-    segment = np.where(np.isfinite(segment), segment, np.nanmean(segment, 0))
-    band = sosfiltfilt(sos, segment - segment.mean(0), axis=0)[20:-20]
-    rms = np.sqrt(np.mean(band ** 2, axis=0))
-    raw = sosfiltfilt(sos, np.nan_to_num(tool.trajectory(track, np.tile(np.eye(4), (N_FRAMES, 1, 1)), FPS)["xyz"][:250]
-                                         - np.nanmean(xyz[:250], 0)), axis=0)[20:-20]
-    print(f"\nband RMS 4-12 Hz per axis, stabilised {np.round(rms, 4)} mm, without compensation "
-          f"{np.round(np.sqrt(np.mean(raw ** 2, 0)), 4)} mm")
+    pixels = dict(rig=data["rig"], tool_px_left=data["tool_px_left"], tool_px_right=data["tool_px_right"])
+    model = tool.learn_tool_model(data["tool_xyz"], data["tool_frame"], N_FRAMES, T_to_first=T, marker_count=5,
+                                  **pixels)
+    track = tool.track_tool(model, data["tool_xyz"], data["tool_frame"], N_FRAMES, T_to_first=T, **pixels)
+    rms = _band_rms_per_axis(tool.trajectory(track, T, FPS)["xyz"])
+    raw = _band_rms_per_axis(tool.trajectory(track, np.tile(np.eye(4), (N_FRAMES, 1, 1)), FPS)["xyz"])
+    print(f"\nband RMS 4-12 Hz per axis, stabilised {np.round(rms, 4)} mm, without compensation {np.round(raw, 4)} mm")
     assert (rms <= 0.01).all()
 
 

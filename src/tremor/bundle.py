@@ -233,6 +233,12 @@ class _Observations:
         return self.px - h[:, :2] / h[:, 2:3], camera_points, h
 
 
+# The loss scale and the outlier limit follow the observations' own scatter (robust sigma of the residuals'
+# components) where it exceeds the configured ones: the scale at the noise, the limit far outside it.
+NOISE_TO_SCALE = 1.0
+NOISE_TO_OUTLIER = 6.0
+
+
 def _robust_weights(residuals: np.ndarray, loss: str, f_scale_px: float) -> np.ndarray:
     """IRLS weights rho'(z), z = (|r| / f_scale)^2, of least_squares' named losses."""
     z = np.sum(residuals ** 2, axis=1) / f_scale_px ** 2
@@ -318,8 +324,15 @@ def _estimate_structure(observations, frames, initial_params, structure0, *, los
     """Joint bundle adjustment of the structure and the poses of ``frames`` (frame 0 held at identity).
 
     Solved twice: the second time without the observations the first left
-    beyond ``outlier_px`` (wrong blobs), whose pull the robust loss only
-    bounds.
+    beyond the outlier limit (wrong blobs), whose pull the robust loss only
+    bounds. The loss scale and the outlier limit are ``f_scale_px`` and
+    ``outlier_px``, or more where the first solve's residuals scatter more
+    (:data:`NOISE_TO_SCALE`, :data:`NOISE_TO_OUTLIER`): a rig calibrated to a
+    pixel, as on worn real prints, must not lose its observations to limits
+    set for a sharper one.
+
+    Returns the (m, 3) structure and the (f_scale, outlier) limits, px, that
+    the second solve used.
     """
     lookup = np.full(int(observations.frame.max()) + 1, -1)
     frames = frames[frames < len(lookup)]
@@ -345,9 +358,12 @@ def _estimate_structure(observations, frames, initial_params, structure0, *, los
             jac_sparsity=_sparsity(free_index, selected.frame, selected.marker, n_free, len(structure0)),
         )
         x = solution.x
+        noise_px = 1.4826 * float(np.median(np.abs(solution.fun))) if len(solution.fun) else 0.0
+        f_scale_px = max(f_scale_px, NOISE_TO_SCALE * noise_px)
+        outlier_px = max(outlier_px, NOISE_TO_OUTLIER * noise_px)
         inlier = np.linalg.norm(solution.fun.reshape(-1, 2), axis=1) <= outlier_px
         selected = selected.subset(inlier)
-    return x[6 * n_free:].reshape(-1, 3)
+    return x[6 * n_free:].reshape(-1, 3), (f_scale_px, outlier_px)
 
 
 def bundle_adjust(
@@ -362,10 +378,10 @@ def bundle_adjust(
     window: int = 500,
     overlap: int = 0,
     loss: str = "soft_l1",
-    f_scale_px: float = 1.0,
+    f_scale_px: float = 0.1,
     structure_frames: int = 150,
     min_markers: int = 3,
-    outlier_px: float = 3.0,
+    outlier_px: float = 0.5,
     max_nfev: int = 100,
     session: str = "",
 ) -> dict[str, np.ndarray]:
@@ -403,7 +419,8 @@ def bundle_adjust(
     loss : str
         Robust loss, as named by ``scipy.optimize.least_squares``.
     f_scale_px : float
-        Residual scale of the robust loss, px.
+        Residual scale of the robust loss, px (at least; more where the
+        residuals scatter more, see :func:`_estimate_structure`).
     structure_frames : int
         Frames (besides frame 0) used to estimate the structure, evenly
         spread over the session; bounds that step's cost.
@@ -411,7 +428,8 @@ def bundle_adjust(
         Inlier markers a frame needs for its own transform; frames with fewer
         are interpolated from their neighbours and flagged.
     outlier_px : float
-        Reprojection error above which an observation is dropped, px.
+        Reprojection error above which an observation is dropped, px (at
+        least, as ``f_scale_px``).
     max_nfev : int
         Function evaluations of the structure's least-squares solve, at most.
     session : str
@@ -462,7 +480,7 @@ def bundle_adjust(
     structure_set = np.concatenate([[0], candidates[take]]) if len(candidates) else np.array([0])
     structure = structure0
     if len(observations.frame):
-        structure = _estimate_structure(
+        structure, (f_scale_px, outlier_px) = _estimate_structure(
             observations, structure_set, params0[structure_set], structure0,
             loss=loss, f_scale_px=f_scale_px, max_nfev=max_nfev, outlier_px=outlier_px,
         )

@@ -4,10 +4,18 @@ The detector is thresholded connected components of the posterior image, found
 coarsely on a downsampled frame and refined in small full-resolution windows.
 It was chosen over MSER by measurement (``benchmarks/bench_detection.py``,
 simulated 640x480, loaded 2-core machine): MSER alone on the full-resolution
-posterior costs 5-11 ms per frame, our whole detection of one kind (HSV,
-lookup, blobs, refinement) 1.7 ms; and on a posterior image (near 0 or 1)
-MSER's stable regions are the thresholded components anyway, so it buys no
-accuracy.
+posterior costs 5-12 ms per frame, our whole detection of one kind (HSV,
+lookup, blobs, refinement, centre) 2.8 ms; and on a posterior image (near 0
+or 1) MSER's stable regions are the thresholded components anyway, so it
+buys no accuracy.
+
+The centre is the centroid of each pixel's marker coverage, unmixed from its
+colour, not of its posterior: the posterior of a mixed edge pixel depends on
+what the marker mixes with (tissue, the instrument's grey or shaded side), so
+a posterior-weighted centroid leans away from the tissue. On simulated
+sessions (seeds 1-3) this took the median centre error from 0.20-0.25 to
+0.10-0.14 px for tool dots and from 0.10-0.14 to 0.04 px for background
+markers, at about a third more detection time.
 """
 from __future__ import annotations
 
@@ -76,6 +84,111 @@ def _strongest_component(candidate: np.ndarray, seed: np.ndarray) -> np.ndarray:
     return (labels == best[:, None, None]) & (best[:, None, None] > 0)
 
 
+def _stacked(windows: np.ndarray, gap: int) -> np.ndarray:
+    """(n, P, P, ...) windows as one (n * (P + gap), P, ...) image, ``gap`` zero rows after each."""
+    n, size = windows.shape[:2]
+    stacked = np.zeros((n, size + gap) + windows.shape[2:], windows.dtype)
+    stacked[:, :size] = windows
+    return stacked.reshape((n * (size + gap),) + windows.shape[2:])
+
+
+def _box_sums(windows: np.ndarray) -> np.ndarray:
+    """Sum over the 3x3 neighbourhood of each pixel of (n, P, P[, k]) float32 windows, zero beyond each window."""
+    n, size = windows.shape[:2]
+    sums = cv2.boxFilter(_stacked(windows, 1), -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    return sums.reshape((n, size + 1) + windows.shape[2:])[:, :size]
+
+
+def _local_background(planes: list[np.ndarray], known: np.ndarray, steps: int) -> list[np.ndarray]:
+    """Each pixel's background colour: the mean over its nearest ``known`` pixels, spread ``steps`` rings inwards.
+
+    Pixels further than ``steps`` from any known pixel (the blob itself,
+    whose colour is near the marker's, so that its background matters
+    little) get the window's mean background.
+
+    Parameters
+    ----------
+    planes : list of (n, P, P) float32
+        Colour channels.
+    known : (n, P, P) bool
+        Background pixels.
+    steps : int
+
+    Returns
+    -------
+    list of (n, P, P) float32
+        The background's channels.
+    """
+    n, size = known.shape[:2]
+    # Stacked windows with a zero row between them, as the weight and the sums
+    # of colour times weight: a pixel reached at a step takes the 3x3 sums of
+    # its neighbours, so no division until the end.
+    weight = known.astype(np.float32)
+    sums = _stacked(np.stack([weight, *(plane * known for plane in planes)], axis=3), 1)
+    inner = _stacked(np.ones(known.shape, bool), 1)
+    for _ in range(steps):
+        reached = ((sums[..., 0] == 0) & inner).astype(np.uint8)
+        cv2.add(sums, cv2.boxFilter(sums, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT),
+                dst=sums, mask=reached)
+    sums = sums.reshape(n, size + 1, size, -1)[:, :size]
+    weight = sums[..., 0]
+    counts = np.maximum(known.reshape(n, -1).sum(axis=1, dtype=np.float32), 1)
+    spread = weight > 0
+    weight = np.maximum(weight, np.float32(1e-6))
+    means = [((plane * known).reshape(n, -1).sum(axis=1) / counts)[:, None, None] for plane in planes]
+    return [np.where(spread, sums[..., 1 + k] / weight, mean) for k, mean in enumerate(means)]
+
+
+def _coverage(colour: np.ndarray, core: np.ndarray, background: np.ndarray, steps: int) -> np.ndarray:
+    """Fraction of each pixel that the marker covers, by unmixing its colour.
+
+    A pixel on a marker's edge is a linear mix of the marker's colour and
+    that of what lies beside it (the camera's blur and JPEG's chroma
+    subsampling are linear too), so its coverage is where its colour falls
+    on the segment from the local background to the marker. Unmixing is on
+    chroma (colour minus its grey level): a grey or dark surround (the
+    instrument, shadows) has none, so shading does not count as marker.
+    Unlike the posterior, this weight is linear in coverage, so its centroid
+    is the centroid of the visible marker.
+
+    Parameters
+    ----------
+    colour : (n, P, P, 3) uint8
+        BGR windows.
+    core : (n, P, P) bool
+        Pixels taken as pure marker (their mean is the marker's colour).
+    background : (n, P, P) bool
+        Pixels known not to be marker.
+    steps : int
+        Rings over which the background colour spreads into the blob.
+
+    Returns
+    -------
+    (n, P, P) float32, >= 0 (0 on ``background``)
+    """
+    n = colour.shape[0]
+    blue, green, red = (colour[..., channel].astype(np.float32) for channel in range(3))
+    # Coordinates in the colour plane normal to grey (orthogonal axes, both
+    # scaled by sqrt(2)): a colour's chroma, its difference from its grey level.
+    planes = [blue - green, (blue + green - 2 * red) / np.float32(np.sqrt(3))]
+    counts = np.maximum(core.reshape(n, -1).sum(axis=1, dtype=np.float32), 1)
+    markers = [(plane * core).reshape(n, -1).sum(axis=1)[:, None, None] / counts[:, None, None] for plane in planes]
+    backs = _local_background(planes, background, steps)
+    along = sum((plane - back) * (marker - back) for plane, back, marker in zip(planes, backs, markers))
+    length = sum((marker - back) ** 2 for back, marker in zip(backs, markers))
+    return np.where(background, np.float32(0), np.maximum(along / np.maximum(length, np.float32(1e-6)), 0))
+
+
+def _windows(image: np.ndarray, x0: np.ndarray, y0: np.ndarray, size: int) -> np.ndarray:
+    """The (n, size, size, ...) windows of ``image`` from corners (x0, y0) >= 0; beyond the image, its edge repeats."""
+    height, width = image.shape[:2]
+    if (x0 + size <= width).all() and (y0 + size <= height).all():
+        return np.stack([image[y:y + size, x:x + size] for x, y in zip(x0, y0)])
+    span = np.arange(size)
+    return image[np.minimum(y0[:, None, None] + span[None, :, None], height - 1),
+                 np.minimum(x0[:, None, None] + span[None, None, :], width - 1)]
+
+
 def detect_blobs(
     model: ColourModel,
     bgr_or_prob: np.ndarray,
@@ -86,29 +199,33 @@ def detect_blobs(
     downsample: int = 2,
     window_pad_px: int = 4,
     centre_ring_px: int = 2,
+    min_area_px: float = 4.0,
     coarse: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """The marker blobs of one image.
 
     Candidate blobs are the connected components of ``posterior >
     coarse_threshold`` on a downsampled image; each is then measured in a
-    full-resolution window around it: the blob is the region of ``posterior >
-    grow_threshold`` connected to most ``posterior > threshold`` seeds, area
-    and shape come from that region, the centre is the posterior-weighted
-    centroid of the region and a ring of ``centre_ring_px`` around it (the
-    partly covered, chroma-blurred edge pixels, which carry the sub-pixel
-    information).
+    full-resolution window around it. The blob is the region connected to
+    most seeds (``posterior > threshold``) of pixels that are seeds, or next
+    to one with a 3x3 mean posterior above ``grow_threshold``; area and shape
+    come from that region. The centre is the centroid of the region and a
+    ring of ``centre_ring_px`` around it (the partly covered, chroma-blurred
+    edge pixels, which carry the sub-pixel information), each pixel weighted
+    by the fraction of it the marker covers, unmixed from its colour
+    (:func:`_coverage`); on a probability image, by the posterior.
 
     Parameters
     ----------
     model : ColourModel
     bgr_or_prob : (h, w, 3) uint8 or (h, w) float
         A BGR image, or a probability image from :func:`colour.probability_image`
-        (then searched at full resolution).
+        (then searched at full resolution, its values taken as they are).
     threshold : float
         Posterior above which a pixel seeds a blob.
     grow_threshold : float
-        Posterior above which a pixel connected to a seed belongs to its blob.
+        Mean posterior (over 3x3 pixels; on a probability image, the pixel's
+        own) above which a pixel next to a seed belongs to its blob.
     coarse_threshold : float
         Posterior above which a downsampled pixel starts a candidate blob; lower
         than ``threshold`` since downsampling mixes a small marker's colour
@@ -121,6 +238,11 @@ def detect_blobs(
     centre_ring_px : int
         Width of the ring of edge pixels around the blob that the centroid
         takes in (a square dilation of this radius).
+    min_area_px : float
+        Smallest blob region whatever the colour model's ``area_min``: JPEG
+        keeps one chroma sample per 2x2 pixels, so a smaller blob's colour is
+        not resolved (a model fit to annotations holding a tiny sliver has
+        ``area_min`` of 2 px, and lets speckles through).
     coarse : (h/d, w/d) float32, optional
         The coarse probability image, where the caller has it already.
 
@@ -162,24 +284,34 @@ def detect_blobs(
     size = cells * scale
     x0 = (np.floor(left + w / 2 - cells / 2) * scale).astype(int)
     y0 = (np.floor(top + h / 2 - cells / 2) * scale).astype(int)
+    # Windows moved inside the image (still on the coarse grid) are plain slices.
+    x0 = np.clip(x0, 0, max((width - size) // scale * scale, 0))
+    y0 = np.clip(y0, 0, max((height - size) // scale * scale, 0))
     span = np.arange(size)
-    xx = x0[:, None, None] + span[None, None, :]
-    yy = y0[:, None, None] + span[None, :, None]
-    valid = (xx >= 0) & (xx < width) & (yy >= 0) & (yy < height)
+    valid = ((x0[:, None, None] + span[None, None, :] < width) & (y0[:, None, None] + span[None, :, None] < height))
     if is_prob:
-        probability = coarse[np.clip(yy, 0, height - 1), np.clip(xx, 0, width - 1)]
+        probability = _windows(coarse, x0, y0, size)
+        grow = probability
     else:
-        window = cv2.cvtColor(bgr_or_prob[np.clip(yy, 0, height - 1), np.clip(xx, 0, width - 1)].reshape(-1, size, 3),
-                              cv2.COLOR_BGR2HSV)
-        probability = lut_lookup(model, hsv_index(window), window[..., 2]).reshape(-1, size, size)
+        pixels = _windows(bgr_or_prob, x0, y0, size)
+        hsv = cv2.cvtColor(pixels.reshape(-1, size, 3), cv2.COLOR_BGR2HSV).reshape(pixels.shape)
+        probability = lut_lookup(model, hsv_index(hsv), hsv[..., 2])
+        # A decoded frame's chroma is subsampled and quantised: the posterior of
+        # single pixels is speckled, that of 3x3 means is not.
+        grow = _box_sums(probability) / 9
     cell = np.arange(cells)
     block = labels[np.clip(y0[:, None, None] // scale + cell[None, :, None], 0, labels.shape[0] - 1),
                    np.clip(x0[:, None, None] // scale + cell[None, None, :], 0, labels.shape[1] - 1)]
     own = (block == ids[:, None, None]).astype(np.uint8).reshape(-1, cells)
     near = cv2.dilate(own, np.ones((3, 3), np.uint8)).reshape(-1, cells, cells) > 0
     near = near.repeat(scale, axis=1).repeat(scale, axis=2)
-    candidate = (probability > grow_threshold) & near & valid
-    inside = _strongest_component(candidate, probability > threshold)
+    seeds = probability > threshold
+    # Growing bridges the one- or two-pixel gaps that chroma speckle leaves
+    # between seeds; beyond a seed's neighbours it would creep into a faintly
+    # tinted surround (a shaded holder face) and pull the centre.
+    by_seed = cv2.dilate(seeds.astype(np.uint8).reshape(-1, size), np.ones((3, 3), np.uint8)).reshape(seeds.shape) > 0
+    candidate = ((grow > grow_threshold) & by_seed | seeds) & near & valid
+    inside = _strongest_component(candidate, seeds)
     # Chroma subsampling blurs a marker's colour edge over about two pixels: the
     # centroid must take in all of that edge, not just the pixels next to the blob.
     ring_kernel = np.ones((2 * centre_ring_px + 1,) * 2, np.uint8)
@@ -191,10 +323,17 @@ def detect_blobs(
     high, low = (sxx + syy) / 2 + root, np.maximum((sxx + syy) / 2 - root, 1e-12)
     elongation = np.sqrt(high / low)
     fill = area / (4 * np.pi * np.sqrt(high * low))
-    weight, x, y, *_ = _patch_moments(np.where(ring, probability, 0), x0, y0)
+    if is_prob:
+        weights = np.where(ring, probability, 0)
+    else:
+        # Background: beyond the ring and not another blob, or too dark to be a
+        # marker (the instrument's shaded side next to its dots).
+        background = valid & ((~ring & (grow <= grow_threshold)) | (ring & (hsv[..., 2] < model.value_min)))
+        weights = np.where(ring, _coverage(pixels, inside & seeds, background, centre_ring_px), 0)
+    weight, x, y, *_ = _patch_moments(weights, x0, y0)
     score = (probability * inside).sum(axis=(1, 2)) / np.maximum(area, 1)
     good = (
-        (area >= model.area_min) & (area <= model.area_max)
+        (area >= max(model.area_min, min_area_px)) & (area <= model.area_max)
         & (elongation <= model.max_elongation) & (fill >= model.min_fill) & (weight > 0)
     )
     return {"x": x[good], "y": y[good], "area": area[good].astype(float), "score": score[good].astype(float)}

@@ -16,9 +16,12 @@ Given the rig and each point's pixels, every pose is then refined on the
 matched markers' pixels in both cameras, and the model's markers likewise:
 a triangulated point is far less certain in depth than across (the
 baseline is short against the working distance), and pixel residuals weigh
-each direction by what the cameras actually see. Markers
-never seen with the seed frame's are added where unmatched points of posed
-frames gather in the model's coordinates (when ``marker_count`` is known).
+each direction by what the cameras actually see; each marker is weighed by
+the scatter of its own residuals over the session (a dot seen obliquely has
+a blob centre several times less precise than one facing the camera).
+Markers never seen with the seed frame's are added where unmatched points of
+frames posed from three markers (else two) gather in the model's
+coordinates (when ``marker_count`` is known).
 
 ``method="longest_track"`` reproduces the original prototype instead:
 nearest-neighbour linking of the triangulated points, longest track kept.
@@ -155,13 +158,46 @@ def _project_pair(rig, xyz):
     return np.hstack([rig.project(xyz, "left"), rig.project(xyz, "right")])
 
 
+def _marker_whitening(residual, marker, n_markers, pixel_sigma_px, *, prior_count=10.0, chi2_reject=18.5):
+    """Per marker (n_markers, 4, 4): maps a residual to pixel_sigma_px-equivalent pixels by that marker's scatter.
+
+    A marker's scatter is the covariance of its residuals (left x, y, right
+    x, y; the two cameras' errors of one blob are correlated, and only what
+    differs between them is a depth error) over the session, about their
+    mean (a constant offset is model error, not noise), shrunk towards
+    ``pixel_sigma_px`` isotropic with the weight of ``prior_count``
+    observations. Residuals beyond the ``chi2_reject`` contour (99.9 % for 4
+    degrees of freedom) are left out, so that a wrong match does not inflate
+    it.
+    """
+    whitening = np.tile(np.eye(4), (n_markers, 1, 1))
+    prior = pixel_sigma_px ** 2 * np.eye(4)
+    for j in range(n_markers):
+        own = residual[marker == j]
+        if len(own) == 0:
+            continue
+        keep = np.ones(len(own), dtype=bool)
+        for _ in range(2):
+            deviation = own - own[keep].mean(0)
+            covariance = (deviation[keep].T @ deviation[keep] + prior_count * prior) / (keep.sum() + prior_count)
+            keep = np.einsum("ki,ij,kj->k", deviation, np.linalg.inv(covariance), deviation) <= chi2_reject
+        whitening[j] = pixel_sigma_px * np.linalg.inv(np.linalg.cholesky(covariance))
+    return whitening
+
+
 def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_left: np.ndarray,
                  tool_px_right: np.ndarray, tool_frame: np.ndarray, marker_index: np.ndarray, *, iterations: int = 5,
-                 pixel_sigma_px: float = 0.2, huber_px: float = 0.6, rotation_prior_deg: float = 2.0) -> np.ndarray:
+                 pixel_sigma_px: float = 0.2, huber_px: float = 0.6, rotation_prior_deg: float = 2.0,
+                 marker_weights: bool = True) -> np.ndarray:
     """Poses re-fitted to the matched markers' pixels in both cameras (Gauss-Newton, all frames at once).
 
     Triangulated points are far less certain in depth than across the line
     of sight; pixel residuals weigh each direction by what the cameras see.
+    With ``marker_weights`` each marker is then weighed by its own observed
+    scatter (a dot seen obliquely has a blob centre several times noisier
+    than one facing the camera) and the poses re-fitted: the centroid's
+    depth, the least certain direction, then comes mostly from the precise
+    markers.
 
     Parameters
     ----------
@@ -175,14 +211,19 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
     tool_frame, marker_index : (k,) int ndarray
         Frame and matched model row (-1 unmatched) of each point.
     iterations : int
-        Gauss-Newton steps.
+        Gauss-Newton steps per pass.
     pixel_sigma_px : float
-        Detector noise, px.
+        Detector noise, px (of every marker without ``marker_weights``; the
+        prior of each marker's own scatter with it).
     huber_px : float
-        Residual beyond which a camera's observation is down-weighted, px.
+        Residual beyond which a camera's observation is down-weighted, px (in
+        ``pixel_sigma_px``-equivalent pixels once markers are weighed).
     rotation_prior_deg : float
         Scale of a frame's rotation change from its warm start: fixes the roll
         about a two-marker pair's axis, which its pixels cannot give.
+    marker_weights : bool
+        Weigh each marker by the covariance of its residuals (both cameras
+        together) over the session, from a first pass.
 
     Returns
     -------
@@ -194,31 +235,39 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
     if not use.any():
         return pose
     frames, frame = np.unique(tool_frame[use], return_inverse=True)
-    body = model[marker_index[use]]
+    marker = marker_index[use]
+    body = model[marker]
     observed = np.hstack([tool_px_left[use], tool_px_right[use]])
     rotation0, translation0 = Rotation.from_matrix(pose[frames, :3, :3]), pose[frames, :3, 3]
-    state = np.zeros((len(frames), 6))
     prior = np.diag(np.r_[np.full(3, (pixel_sigma_px / np.radians(rotation_prior_deg)) ** 2), np.zeros(3)])
 
     def predict(state):
         rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
         return _project_pair(rig, rotation[frame].apply(body) + translation0[frame] + state[frame, 3:])
 
-    step = 1e-6
-    for _ in range(iterations):
-        predicted = predict(state)
-        residual = observed - predicted
-        # By hand rather than least_squares per frame (too slow on long videos): seven projections of all points,
-        # numerical Jacobian, one batched 6x6 solve per frame.
-        jacobian = np.stack([(predict(state + step * np.eye(6)[c]) - predicted) / step for c in range(6)], axis=2)
-        size = np.linalg.norm(residual.reshape(-1, 2, 2), axis=2)
-        weight = np.repeat(np.minimum(1.0, huber_px / np.maximum(size, 1e-12)), 2, axis=1)
-        hessian = np.zeros((len(frames), 6, 6))
-        gradient = np.zeros((len(frames), 6))
-        np.add.at(hessian, frame, np.einsum("kri,kr,krj->kij", jacobian, weight, jacobian))
-        np.add.at(gradient, frame, np.einsum("kri,kr,kr->ki", jacobian, weight, residual))
-        gradient[:, :3] -= prior[0, 0] * state[:, :3]
-        state = state + np.linalg.solve(hessian + prior + 1e-9 * np.eye(6), gradient[..., None])[..., 0]
+    def solve(whitening):
+        state = np.zeros((len(frames), 6))
+        step = 1e-6
+        for _ in range(iterations):
+            predicted = predict(state)
+            residual = np.einsum("kij,kj->ki", whitening, observed - predicted)
+            # By hand rather than least_squares per frame (too slow on long videos): seven projections of all
+            # points, numerical Jacobian, one batched 6x6 solve per frame.
+            jacobian = np.stack([(predict(state + step * np.eye(6)[c]) - predicted) / step for c in range(6)], axis=2)
+            jacobian = np.einsum("kij,kjc->kic", whitening, jacobian)
+            size = np.linalg.norm(residual.reshape(-1, 2, 2), axis=2)
+            weight = np.repeat(np.minimum(1.0, huber_px / np.maximum(size, 1e-12)), 2, axis=1)
+            hessian = np.zeros((len(frames), 6, 6))
+            gradient = np.zeros((len(frames), 6))
+            np.add.at(hessian, frame, np.einsum("kri,kr,krj->kij", jacobian, weight, jacobian))
+            np.add.at(gradient, frame, np.einsum("kri,kr,kr->ki", jacobian, weight, residual))
+            gradient[:, :3] -= prior[0, 0] * state[:, :3]
+            state = state + np.linalg.solve(hessian + prior + 1e-9 * np.eye(6), gradient[..., None])[..., 0]
+        return state
+
+    state = solve(np.tile(np.eye(4), (len(body), 1, 1)))
+    if marker_weights:
+        state = solve(_marker_whitening(observed - predict(state), marker, len(model), pixel_sigma_px)[marker])
     rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
     pose[frames, :3, :3] = rotation.as_matrix()
     pose[frames, :3, 3] = translation0 + state[:, 3:]
@@ -323,8 +372,11 @@ def learn_tool_model(
                             max_gap=0, start_frame=seed_frame, **pixels)
         model = _model_from_poses(model, tool_xyz, tool_frame, fitted, min_markers=3)
         if marker_count is not None and len(model) < marker_count:
-            model = _grow_model(model, tool_xyz, tool_frame, track, fitted, gate_mm=gate_mm, cluster_mm=grow_cluster_mm,
-                                min_frames=grow_min_frames, max_markers=marker_count)
+            # Frames posed from a pair carry its roll from the previous frame: their points land off the marker.
+            for posed_from in (3, 2):
+                model = _grow_model(model, tool_xyz, tool_frame, track, fitted, gate_mm=gate_mm,
+                                    cluster_mm=grow_cluster_mm, min_frames=grow_min_frames, max_markers=marker_count,
+                                    min_markers=posed_from)
         if rig is not None:
             model = _refine_model(model, rig, tool_px_left, tool_px_right, tool_frame, fitted)
         model = model - model.mean(0)
@@ -345,15 +397,15 @@ def _model_from_poses(model, tool_xyz, tool_frame, fitted, *, min_markers):
 
 
 def _grow_model(model, tool_xyz, tool_frame, track, fitted, *, gate_mm, cluster_mm, min_frames, max_markers,
-                min_fraction=0.6):
+                min_markers=2, min_fraction=0.6):
     """Markers never seen with the seed frame's: unmatched points that stay at one place in the model's coordinates.
 
-    Only points of frames posed from two or more known markers are used. A
+    Only points of frames posed from ``min_markers`` or more known markers are used. A
     gathering is kept when most of its tracks' points fall in it: a
     second instrument or stray blob, moving in those coordinates, gathers
     only for a while along its track.
     """
-    posed = np.isfinite(fitted["pose"]).all((1, 2)) & (fitted["n_markers_used"] >= 2)
+    posed = np.isfinite(fitted["pose"]).all((1, 2)) & (fitted["n_markers_used"] >= min_markers)
     candidate = np.flatnonzero((fitted["marker_index"] < 0) & posed[tool_frame])
     body = apply_per_frame(np.linalg.inv(fitted["pose"][tool_frame[candidate]]), tool_xyz[candidate])
     if len(model):
@@ -375,6 +427,8 @@ def _grow_model(model, tool_xyz, tool_frame, track, fitted, *, gate_mm, cluster_
         if len(members) < min_fraction * own_tracks.sum():
             continue
         model = np.vstack([model, np.median(body[members], axis=0)])
+        # Its scattered points beyond cluster_mm are its own too, not a marker beside it.
+        taken |= np.linalg.norm(body - model[-1], axis=1) <= gate_mm
         taken[members] = True
     return model
 
@@ -470,6 +524,7 @@ def track_tool(
     tool_px_right: np.ndarray | None = None,
     pixel_sigma_px: float = 0.2,
     rotation_prior_deg: float = 2.0,
+    marker_weights: bool = True,
 ) -> dict[str, np.ndarray]:
     """Fit the rigid model every frame to whichever of its markers are visible.
 
@@ -504,6 +559,7 @@ def track_tool(
         the markers' pixels.
     tool_px_left, tool_px_right : (k, 2) ndarray, optional
     pixel_sigma_px, rotation_prior_deg : float
+    marker_weights : bool
         See :func:`refine_poses`.
 
     Returns
@@ -545,7 +601,7 @@ def track_tool(
     tracked = used >= 2
     if pixels is not None:
         pose = refine_poses(model, pose, rig, *pixels, tool_frame, marker_index, pixel_sigma_px=pixel_sigma_px,
-                            rotation_prior_deg=rotation_prior_deg)
+                            rotation_prior_deg=rotation_prior_deg, marker_weights=marker_weights)
     filled = np.zeros(n_frames, dtype=bool)
     if tracked.any() and max_gap > 0:
         world = np.where(tracked[:, None, None], motion @ np.where(tracked[:, None, None], pose, np.eye(4)), np.eye(4))
@@ -581,8 +637,27 @@ def _start_frame(model, tool_xyz, by_frame, *, tol_mm, candidates=30):
     return best
 
 
+def _acquire_pair(model, points, tol_mm):
+    """A two-marker model's pose from the point pair whose distance fits best; None when none fits within tol_mm.
+
+    Its roll about the pair's axis is arbitrary and which end is which is a
+    guess: neither moves the centroid, the pair's midpoint.
+    """
+    if len(points) < 2:
+        return None
+    i, j = np.triu_indices(len(points), 1)
+    mismatch = np.abs(np.linalg.norm(points[i] - points[j], axis=1) - np.linalg.norm(model[1] - model[0]))
+    best = int(np.argmin(mismatch))
+    if mismatch[best] > tol_mm:
+        return None
+    transform = np.eye(4)
+    transform[:3, :3] = _align_pair(np.eye(3), model, points[[i[best], j[best]]])
+    transform[:3, 3] = points[[i[best], j[best]]].mean(0) - transform[:3, :3] @ model.mean(0)
+    return transform
+
+
 def _fit_frame(model, points, predicted_pose, *, gate_mm, inlier_mm):
-    """One frame's pose: gated association to the prediction, else acquisition from triples."""
+    """One frame's pose: gated association to the prediction, else acquisition from triples (pairs for a pair)."""
     transform, rows, cols = None, np.zeros(0, dtype=int), np.zeros(0, dtype=int)
     if predicted_pose is not None:
         rows, cols = _associate(apply(predicted_pose, model), points, gate_mm)
@@ -596,6 +671,10 @@ def _fit_frame(model, points, predicted_pose, *, gate_mm, inlier_mm):
             kept = dict(zip(acquired_cols, acquired_rows))
             if len(rows) < 2 or all(kept.get(c) == r for r, c in zip(rows, cols)):
                 rows, cols = acquired_rows, acquired_cols
+    if predicted_pose is None and len(rows) < 2 and len(model) == 2:
+        predicted_pose = _acquire_pair(model, points, inlier_mm)
+        if predicted_pose is not None:
+            rows, cols = _associate(apply(predicted_pose, model), points, gate_mm)
     for _ in range(2):
         if len(rows) >= 3:
             transform, inliers = fit_rigid_robust(model[rows], points[cols], inlier_mm=inlier_mm)
