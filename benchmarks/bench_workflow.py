@@ -77,7 +77,7 @@ def main() -> None:
             work = workflow_copy(scratch / f"j{jobs}")
             run = run_workflow(work, jobs, args.frames)
             runs.append(run)
-            print(f"-j{jobs}: python {run["command"]} (cwd {work})")
+            print(f"-j{jobs}: python {run['command']} (cwd {work})")
             if run["returncode"] != 0:
                 print(f"  FAILED (exit {run['returncode']}); last lines of its log:")
                 print("\n".join(run["log"].splitlines()[-30:]))
