@@ -48,11 +48,9 @@ STATIC_FLOOR_FAILS = (
     "centres")
 
 
-@pytest.fixture(scope="module")
-def session(tmp_path_factory):
-    out = tmp_path_factory.mktemp("motion")
-    session_dir, truth_path = simulate.simulate_session(out, "motion", seed=SEED, n_frames=N_FRAMES,
-                                                        second_instrument=True)
+def _rendered(out, name, n_frames, **scene):
+    """A rendered session through colour models, detection, 3D points and motion compensation (true cameras)."""
+    session_dir, truth_path = simulate.simulate_session(out, name, seed=SEED, n_frames=n_frames, **scene)
     truth, _ = io.read_h5(truth_path)
     rig = StereoRig.from_h5(truth_path)
     models = colour.fit_marker_models(session_dir / "Color_Markers")
@@ -62,47 +60,41 @@ def session(tmp_path_factory):
         points = background.locate_markers(rig, detections, truth["background_markers"].shape[0])
         motion = bundle.compensate(rig, points["background"], points["background_px_left"],
                                    points["background_px_right"], points["background_observed_left"],
-                                   points["background_observed_right"], session="motion")
-        T = motion["T_to_first"]
-        pixels = dict(rig=rig, tool_px_left=points["tool_px_left"], tool_px_right=points["tool_px_right"])
-        model = tool.learn_tool_model(points["tool_xyz"], points["tool_frame"], N_FRAMES,
-                                      marker_count=truth["tool_markers_body"].shape[0], T_to_first=T, **pixels)
-        track = tool.track_tool(model, points["tool_xyz"], points["tool_frame"], N_FRAMES, T_to_first=T, **pixels)
-        path = tool.trajectory(track, T, FPS)
-    return {"truth": truth, "points": points, "motion": motion, "model": model, "track": track, "path": path}
+                                   points["background_observed_right"], session=name)
+    return truth, rig, points, motion
 
 
 def _run_tool(rig, points, n_frames, marker_count, T):
     pixels = dict(rig=rig, tool_px_left=points["tool_px_left"], tool_px_right=points["tool_px_right"])
-    model = tool.learn_tool_model(points["tool_xyz"], points["tool_frame"], n_frames, marker_count=marker_count,
-                                  T_to_first=T, **pixels)
-    track = tool.track_tool(model, points["tool_xyz"], points["tool_frame"], n_frames, T_to_first=T, **pixels)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = tool.learn_tool_model(points["tool_xyz"], points["tool_frame"], n_frames, marker_count=marker_count,
+                                      T_to_first=T, **pixels)
+        track = tool.track_tool(model, points["tool_xyz"], points["tool_frame"], n_frames, T_to_first=T, **pixels)
     return model, track
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    truth, rig, points, motion = _rendered(tmp_path_factory.mktemp("motion"), "motion", N_FRAMES,
+                                           second_instrument=True)
+    T = motion["T_to_first"]
+    model, track = _run_tool(rig, points, N_FRAMES, truth["tool_markers_body"].shape[0], T)
+    path = tool.trajectory(track, T, FPS)
+    return {"truth": truth, "points": points, "motion": motion, "model": model, "track": track, "path": path}
 
 
 @pytest.fixture(scope="module")
 def static_session(tmp_path_factory):
     """A motionless instrument under the moving microscope (issue 6): whatever the trajectory shows is noise."""
-    out = tmp_path_factory.mktemp("static")
-    session_dir, truth_path = simulate.simulate_session(out, "static", seed=SEED, n_frames=N_STATIC,
-                                                        static_tool=True)
-    truth, _ = io.read_h5(truth_path)
-    rig = StereoRig.from_h5(truth_path)
-    models = colour.fit_marker_models(session_dir / "Color_Markers")
-    detections = detection.detect_video(session_dir / "left_video.avi", session_dir / "right_video.avi", models)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        points = background.locate_markers(rig, detections, truth["background_markers"].shape[0])
-        motion = bundle.compensate(rig, points["background"], points["background_px_left"],
-                                   points["background_px_right"], points["background_observed_left"],
-                                   points["background_observed_right"], session="static")
-        T = motion["T_to_first"]
-        model, track = _run_tool(rig, points, N_STATIC, truth["tool_markers_body"].shape[0], T)
-        path = tool.trajectory(track, T, FPS)
-        raw = tool.trajectory(track, np.tile(np.eye(4), (N_STATIC, 1, 1)), FPS)
-        _, true_track = _run_tool(rig, points, N_STATIC, truth["tool_markers_body"].shape[0], truth["T_to_first"])
-        true_T = tool.trajectory(true_track, truth["T_to_first"], FPS)
-    return {"truth": truth, "model": model, "path": path, "raw": raw, "true_T": true_T}
+    truth, rig, points, motion = _rendered(tmp_path_factory.mktemp("static"), "static", N_STATIC, static_tool=True)
+    T = motion["T_to_first"]
+    marker_count = truth["tool_markers_body"].shape[0]
+    model, track = _run_tool(rig, points, N_STATIC, marker_count, T)
+    _, true_track = _run_tool(rig, points, N_STATIC, marker_count, truth["T_to_first"])
+    return {"truth": truth, "model": model, "path": tool.trajectory(track, T, FPS),
+            "raw": tool.trajectory(track, np.tile(np.eye(4), (N_STATIC, 1, 1)), FPS),
+            "true_T": tool.trajectory(true_track, truth["T_to_first"], FPS)}
 
 
 def _working_area_errors(truth, T):
