@@ -30,22 +30,20 @@ FPS = 30.0
 # the detected tool blob centres scatter 0.1-1.5 px about the truth blobs (most for oblique markers).
 TOOL_MODEL_FAILS = (
     "tool: model of 4 of 5 markers (one is never seen in both cameras, and the true centroid of the other 4 is "
-    "itself 0.109 mm RMS from tool_centroid after alignment); measured RMSE 0.144 mm after alignment (0.495 "
-    "unaligned), 0.072 mm against the true centroid of its own 4 markers (0.039 mm on the truth blob centres: the "
-    "detected tool blob centres are the limit); band RMS 0.070 vs true 0.058 mm; matched points, none of them the "
-    "second instrument's, up to 0.58 mm from their marker (triangulation depth error)")
+    "itself 0.109 mm RMS from tool_centroid after alignment); measured RMSE 0.145 mm after alignment (0.500 "
+    "unaligned); matched points, none of them the second instrument's, up to 0.75 mm from their marker "
+    "(triangulation depth error)")
 
 # Issue 6: a motionless instrument under the moving microscope should show <= 0.01 mm in the tremor band. The floor
 # is the depth noise of the tool markers' triangulation (the true transforms give the same) and it is the detector's:
 # on the truth blob centres the same fit gives 0.003 mm.
 STATIC_FLOOR_FAILS = (
-    "tool markers' depth noise: measured stabilised band RMS [0.0016 0.0028 0.0172] mm per axis ([0.0016 0.0029 "
-    "0.0177] with the true transforms, [0.0182 0.0198 0.0281] without compensation); 0.0027 mm z on the truth blob "
-    "centres (240-frame session, seed 1). Bound at 0.1 px centre noise: disparity 0.14 px -> ~0.074 mm depth per "
-    "marker at 185 mm, /sqrt(4) markers seen, *sqrt(8/15) band -> ~0.027 mm. Detected centres scatter 0.04-0.06 px "
-    "on the dots facing the cameras, 0.1-0.4 px on oblique ones; weighing each marker by its own scatter gives "
-    "0.017-0.020 mm z, the best linear weighting of the markers' own depth errors ~0.012 mm. 0.01 mm needs ~0.03 px "
-    "centres")
+    "tool markers' depth noise: measured stabilised band RMS [0.0017 0.0023 0.0147] mm per axis ([0.0017 0.0023 "
+    "0.0152] with the true transforms, [0.0183 0.0206 0.0246] without compensation; 120 frames, seed 1). Bound at "
+    "0.1 px centre noise: disparity 0.14 px -> ~0.074 mm depth per marker at 185 mm, /sqrt(4) markers seen, "
+    "*sqrt(8/15) band -> ~0.027 mm. Detected centres scatter 0.04-0.06 px on the dots facing the cameras, 0.1-0.6 px "
+    "on oblique ones; weighing each observation by its marker's local scatter brings z to 0.015 mm; 0.01 mm needs "
+    "~0.03 px centres")
 
 
 def _rendered(out, name, n_frames, **scene):
@@ -189,7 +187,6 @@ def test_trajectory_against_the_true_centroid(session):
     assert aligned <= 0.05
 
 
-@pytest.mark.xfail(strict=True, reason=TOOL_MODEL_FAILS)
 def test_tremor_band_is_recovered(session):
     truth, path = session["truth"], session["path"]
     tracked = path["tracked"]

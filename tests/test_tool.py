@@ -213,8 +213,8 @@ def _band_rms_per_axis(xyz, n=250):
 @pytest.mark.xfail(strict=True, reason=(
     "issue 6 target 0.01 mm is below the physics bound: 0.1 px centre noise -> 0.14 px disparity -> ~0.074 mm depth "
     "per marker at 185 mm, /sqrt(5) markers, *sqrt(8/15) band -> ~0.024 mm (more when markers hide). Measured "
-    "stabilised [0.0042 0.0085 0.0273] mm per axis, z being the depth noise (without compensation [0.0183 0.0089 "
-    "0.0276])"))
+    "stabilised [0.0040 0.0042 0.0263] mm per axis, z being the depth noise (without compensation [0.0184 0.0051 "
+    "0.0266])"))
 def test_noise_floor_motionless_instrument(moving):
     data = tool_scene(moving=False)
     T = moving["motion"]["T_to_first"]  # same microscope motion and background
@@ -247,3 +247,42 @@ def test_write_trajectory(tmp_path, moving):
     data, attrs = io.read_h5(path)
     assert data["xyz"].shape == (N_FRAMES, 3) and data["xyz_raw"].shape == (N_FRAMES, 3)
     assert attrs["fps"] == FPS and attrs["session"] == "s"
+
+
+def shaft_scene(rig, *, n=240, seed=0):
+    """Five dots round a thin shaft (nearly on a line), three of them seen at a time, the set changing every
+    half second; the instrument rolls slowly by +-40 degrees. The warm start's roll is
+    off by 8 degrees RMS, independently each frame, as a fit in 3D gives it."""
+    rng = np.random.default_rng(seed)
+    angle = np.pi / 2 + np.linspace(-1.9, 1.9, 5)
+    body = np.stack([np.array([0.0, 4.5, 1.5, 6.0, 3.0]), 0.6 * np.cos(angle), 0.6 * np.sin(angle)], 1)
+    body -= body.mean(0)
+    t = np.arange(n) / FPS
+    rotation = Rotation.from_rotvec([0.2, 0.5, 0.1]) * Rotation.from_rotvec(
+        np.outer(np.radians(40) * np.sin(2 * np.pi * 0.2 * t), [1.0, 0.0, 0.0]))
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = rotation.as_matrix()
+    poses[:, :3, 3] = WORKING_POINT + [0.0, -2.0, -3.0] + np.outer(np.sin(2 * np.pi * 8.0 * t), [0.01, 0.0, 0.0])
+    subsets = [[0, 1, 2], [1, 2, 3], [2, 3, 4], [0, 1, 3], [1, 3, 4]]
+    seen = [subsets[(i // 15) % len(subsets)] for i in range(n)]
+    frame = np.concatenate([np.full(len(s), i) for i, s in enumerate(seen)])
+    marker = np.concatenate(seen)
+    points = np.einsum("kij,kj->ki", poses[frame, :3, :3], body[marker]) + poses[frame, :3, 3]
+    px_left = rig.project(points, "left") + rng.normal(0, 0.1, (len(points), 2))
+    px_right = rig.project(points, "right") + rng.normal(0, 0.1, (len(points), 2))
+    warm = poses.copy()
+    warm[:, :3, :3] = (rotation * Rotation.from_rotvec(np.outer(rng.normal(0, np.radians(8), n), [1.0, 0.0, 0.0]))
+                       ).as_matrix()
+    warm[:, :3, 3] += rng.normal(0, 0.03, (n, 3))
+    return body, poses, warm, px_left, px_right, frame, marker
+
+
+def test_roll_is_not_held_to_the_warm_start(moving):
+    # With three or more dots the pixels give the roll; a prior towards a warm start fitted in 3D (its roll
+    # several degrees off) put that error into the whole set's centroid (y band RMS 0.0046 mm here, 0.0026 without).
+    body, poses, warm, px_left, px_right, frame, marker = shaft_scene(moving["rig"])
+    refined = tool.refine_poses(body, warm, moving["rig"], px_left, px_right, frame, marker)
+    assert np.isfinite(refined).all()
+    error = _band_rms_per_axis(refined[:, :3, 3] - poses[:, :3, 3], n=len(poses))
+    print(f"\ncentroid of dots nearly on the shaft's line, 4-12 Hz band RMS error per axis {np.round(error, 4)} mm")
+    assert (error[:2] <= 0.0035).all()

@@ -18,7 +18,13 @@ a triangulated point is far less certain in depth than across (the
 baseline is short against the working distance), and pixel residuals weigh
 each direction by what the cameras actually see; each marker is weighed by
 the scatter of its own residuals over the session (a dot seen obliquely has
-a blob centre several times less precise than one facing the camera).
+a blob centre several times less precise than one facing the camera), and
+each observation by its marker's jitter over the frames around it (while it
+is turned away). The pixels alone give every direction of a pose but the
+roll about a pair's axis; the roll about the shaft, poorly given by dots
+nearly on its line, also draws on the frames around, each by what it knows
+of it, while position and tilt stay each frame's own: the whole set's
+centroid lies off the shaft's line and swings with the roll.
 Markers never seen with the seed frame's are added where unmatched points of
 frames posed from three markers (else two) gather in the model's
 coordinates (when ``marker_count`` is known).
@@ -185,9 +191,67 @@ def _marker_whitening(residual, marker, n_markers, pixel_sigma_px, *, prior_coun
     return whitening
 
 
+def _local_scale(residual, marker, frame_of, pixel_sigma_px, *, window=10, prior_count=4.0):
+    """(k, 4) factor on each observation's pixel residual (left x, y, right x, y): pixel_sigma_px over its local jitter.
+
+    A dot turning away from a camera becomes a thin sliver whose centre
+    jitters several times more than when it faces it, for as long as it stays
+    turned. Each marker's residuals are taken in time order; their second
+    differences (blind to a slowly varying offset) give the jitter, averaged
+    over ``window`` observations either side and shrunk towards
+    ``pixel_sigma_px`` with the weight of ``prior_count`` observations.
+    """
+    scale = np.ones((len(marker), 4))
+    for j in np.unique(marker):
+        own = np.flatnonzero(marker == j)
+        own = own[np.argsort(frame_of[own], kind="stable")]
+        if len(own) < 3:
+            continue
+        r = residual[own]
+        second = np.zeros_like(r)
+        second[1:-1] = (r[2:] - 2 * r[1:-1] + r[:-2]) ** 2 / 6
+        second[0], second[-1] = second[1], second[-2]
+        position = np.arange(len(own))
+        low, high = np.maximum(position - window, 0), np.minimum(position + window + 1, len(own))
+        for column in (0, 2):
+            summed = np.r_[0.0, np.cumsum(second[:, column] + second[:, column + 1])]
+            total, count = summed[high] - summed[low], high - low
+            variance = (total + prior_count * 2 * pixel_sigma_px ** 2) / (2 * count + 2 * prior_count)
+            scale[own, column:column + 2] = (pixel_sigma_px / np.sqrt(variance))[:, None]
+    return scale
+
+
+def _neighbour_rotation(rotation, frames, information, window_frames):
+    """Each frame's neighbours' rotations averaged, and the information they carry about it.
+
+    A neighbour counts with its own ``information`` discounted by a Gaussian
+    in its distance in time (``window_frames`` sigma, up to three sigma): the
+    instrument turns meanwhile. The frame itself is left out.
+
+    Returns
+    -------
+    reference : Rotation
+        (n,) the weighted mean (the frame's own rotation where no neighbour counts).
+    total : (n,) ndarray
+        Sum of the discounted information.
+    """
+    result = rotation.as_quat()
+    total = np.zeros(len(frames))
+    for f, at in enumerate(frames):
+        near = np.flatnonzero(np.abs(frames - at) <= 3 * window_frames)
+        near = near[near != f]
+        w = information[near] * np.exp(-0.5 * ((frames[near] - at) / window_frames) ** 2)
+        if len(near) and w.sum() > 0:
+            result[f] = rotation[near].mean(weights=w).as_quat()
+            total[f] = w.sum()
+    return Rotation.from_quat(result), total
+
+
 def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_left: np.ndarray,
                  tool_px_right: np.ndarray, tool_frame: np.ndarray, marker_index: np.ndarray, *, iterations: int = 5,
                  pixel_sigma_px: float = 0.2, huber_px: float = 0.6, rotation_prior_deg: float = 2.0,
+                 free_rotation_prior_deg: float = 30.0, local_weights: bool = True,
+                 roll_window_frames: float | None = 3.0, roll_change_deg: float = 1.0,
                  marker_weights: bool = True) -> np.ndarray:
     """Poses re-fitted to the matched markers' pixels in both cameras (Gauss-Newton, all frames at once).
 
@@ -197,7 +261,11 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
     scatter (a dot seen obliquely has a blob centre several times noisier
     than one facing the camera) and the poses re-fitted: the centroid's
     depth, the least certain direction, then comes mostly from the precise
-    markers.
+    markers. With ``roll_window_frames`` a last pass holds each frame's roll
+    about the shaft near its neighbours' (weighed by the information their
+    pixels give on it, discounted with time) with the frame's own tilt;
+    translations stay free per frame, so the tremor band of the position is
+    not filtered.
 
     Parameters
     ----------
@@ -219,8 +287,24 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
         Residual beyond which a camera's observation is down-weighted, px (in
         ``pixel_sigma_px``-equivalent pixels once markers are weighed).
     rotation_prior_deg : float
-        Scale of a frame's rotation change from its warm start: fixes the roll
-        about a two-marker pair's axis, which its pixels cannot give.
+        Scale of the change of a two-marker frame's roll about the pair's axis
+        (which its pixels cannot give) from its warm start.
+    free_rotation_prior_deg : float
+        Scale of every other rotation change from the warm start, loose (a
+        few times the 5-15 degrees by which a warm start fitted in 3D has its
+        roll off): the pixels give those.
+    local_weights : bool
+        With ``marker_weights``: weigh each observation also by its marker's
+        jitter over the ``window`` observations around it (see
+        :func:`_local_scale`).
+    roll_window_frames : float or None
+        Time scale (Gaussian sigma, frames) over which neighbouring frames of
+        three or more markers inform a frame's roll about the shaft (the
+        model's principal axis); None: each frame's roll is its own.
+    roll_change_deg : float
+        Roll by which the instrument's turning may leave a frame off its
+        neighbours' (symmetric, so a steady turn cancels) mean, added to their
+        own uncertainty.
     marker_weights : bool
         Weigh each marker by the covariance of its residuals (both cameras
         together) over the session, from a first pass.
@@ -239,13 +323,25 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
     body = model[marker]
     observed = np.hstack([tool_px_left[use], tool_px_right[use]])
     rotation0, translation0 = Rotation.from_matrix(pose[frames, :3, :3]), pose[frames, :3, 3]
-    prior = np.diag(np.r_[np.full(3, (pixel_sigma_px / np.radians(rotation_prior_deg)) ** 2), np.zeros(3)])
+    prior = np.zeros((len(frames), 6, 6))
+    prior[:, :3, :3] = (pixel_sigma_px / np.radians(free_rotation_prior_deg)) ** 2 * np.eye(3)
+    # Only a pair leaves a direction to the prior, the roll about its axis: pixels give every other one.
+    # Markers are matched one to one, so a frame's point count is its marker count.
+    count = np.bincount(frame, minlength=len(frames))
+    pair = count == 2
+    in_pair = np.flatnonzero(pair[frame])
+    ends = in_pair[np.argsort(frame[in_pair], kind="stable")].reshape(-1, 2)
+    pair_axis = np.zeros((len(frames), 3))
+    pair_axis[pair] = body[ends[:, 1]] - body[ends[:, 0]]
+    pair_axis[pair] /= np.linalg.norm(pair_axis[pair], axis=1, keepdims=True)
+    pair_strength = (pixel_sigma_px / np.radians(rotation_prior_deg)) ** 2
+    prior[:, :3, :3] += pair_strength * np.einsum("fi,fj->fij", *2 * [rotation0.apply(pair_axis)])
 
     def predict(state):
         rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
         return _project_pair(rig, rotation[frame].apply(body) + translation0[frame] + state[frame, 3:])
 
-    def solve(whitening):
+    def solve(whitening, prior, target):
         state = np.zeros((len(frames), 6))
         step = 1e-6
         for _ in range(iterations):
@@ -261,13 +357,51 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
             gradient = np.zeros((len(frames), 6))
             np.add.at(hessian, frame, np.einsum("kri,kr,krj->kij", jacobian, weight, jacobian))
             np.add.at(gradient, frame, np.einsum("kri,kr,kr->ki", jacobian, weight, residual))
-            gradient[:, :3] -= prior[0, 0] * state[:, :3]
+            gradient -= np.einsum("fij,fj->fi", prior, state) - target
             state = state + np.linalg.solve(hessian + prior + 1e-9 * np.eye(6), gradient[..., None])[..., 0]
-        return state
+        return state, hessian
 
-    state = solve(np.tile(np.eye(4), (len(body), 1, 1)))
+    no_target = np.zeros((len(frames), 6))
+    state, hessian = solve(np.tile(np.eye(4), (len(body), 1, 1)), prior, no_target)
+    whitening = np.tile(np.eye(4), (len(body), 1, 1))
     if marker_weights:
-        state = solve(_marker_whitening(observed - predict(state), marker, len(model), pixel_sigma_px)[marker])
+        residual = observed - predict(state)
+        scale = np.ones_like(residual)
+        if local_weights:
+            scale = _local_scale(residual, marker, frames[frame], pixel_sigma_px)
+        whitening = _marker_whitening(scale * residual, marker, len(model), pixel_sigma_px)[marker] * scale[:, None, :]
+        state, hessian = solve(whitening, prior, no_target)
+    if roll_window_frames and len(model) >= 3:
+        # The roll about the shaft, poorly given by dots nearly on its line (by a pair not at all), also comes
+        # from the frames around, with what they know of it; position and tilt stay each frame's own.
+        rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
+        translation0 = translation0 + state[:, 3:]
+        shaft = np.linalg.svd(model - model.mean(0), full_matrices=False)[2][0]
+        axis = rotation.apply(shaft)
+        roll_variance = np.einsum("fi,fij,fj->f", axis, np.linalg.inv(hessian + 1e-9 * np.eye(6))[:, :3, :3], axis)
+        information = np.where(pair, 0.0, 1.0 / np.maximum(roll_variance, 1e-12))
+        reference, total = _neighbour_rotation(rotation, frames, information, roll_window_frames)
+        # The neighbours' roll with the frame's own tilt: the smallest turn taking the reference's shaft onto the
+        # frame's.
+        before = reference.apply(shaft)
+        normal = np.cross(before, axis)
+        sine = np.linalg.norm(normal, axis=1, keepdims=True)
+        angle = np.arctan2(sine, np.sum(before * axis, axis=1, keepdims=True))
+        rotation0 = Rotation.from_rotvec(normal / np.maximum(sine, 1e-12) * angle) * reference
+        # Solver units are information times pixel_sigma_px ** 2. The neighbours' roll is as uncertain as their
+        # information says, and the instrument's turning may leave the frame roll_change_deg off it.
+        variance = pixel_sigma_px ** 2 / np.maximum(total, 1e-300) + np.radians(roll_change_deg) ** 2
+        strength = np.where(total > 0, pixel_sigma_px ** 2 / variance, 0.0)
+        roll_prior = np.zeros_like(prior)
+        roll_prior[:, :3, :3] = (pixel_sigma_px / np.radians(free_rotation_prior_deg)) ** 2 * np.eye(3)
+        roll_prior[:, :3, :3] += strength[:, None, None] * np.einsum("fi,fj->fij", axis, axis)
+        # A pair's roll about its own axis still leans on its first estimate (the warm start's) as before.
+        own_axis = rotation.apply(pair_axis)
+        own_prior = pair_strength * np.einsum("fi,fj->fij", own_axis, own_axis)
+        roll_prior[:, :3, :3] += own_prior
+        target = np.zeros((len(frames), 6))
+        target[:, :3] = np.einsum("fij,fj->fi", own_prior, (rotation * rotation0.inv()).as_rotvec())
+        state, _ = solve(whitening, roll_prior, target)
     rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
     pose[frames, :3, :3] = rotation.as_matrix()
     pose[frames, :3, 3] = translation0 + state[:, 3:]
