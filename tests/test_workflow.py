@@ -1,6 +1,7 @@
 """The workflow end to end on a short demo study, in a scratch copy of the repository."""
 from __future__ import annotations
 
+import csv
 import os
 import re
 import shutil
@@ -391,3 +392,42 @@ def test_a_run_killed_in_the_per_frame_stage_resumes_to_bit_identical_results(de
     assert sorted(got) == sorted(expected)
     differing = [name for name in expected if _datasets(expected[name]) != _datasets(got[name])]
     assert not differing, f"datasets differ from the uninterrupted run in {differing}"
+
+
+def _demo_table(demo_run: Path) -> list[dict]:
+    with open(demo_run / "results" / "study" / "tremor_summary.tsv") as handle:
+        return list(csv.DictReader(handle, delimiter="\t"))
+
+
+@pytest.mark.slow
+def test_demo_peaks_are_within_one_bin_of_the_true_tremor(demo_run):
+    rows = _demo_table(demo_run)
+    assert len(rows) >= 4
+    for row in rows:
+        bin_hz = float(row["fps"]) / int(row["n_frames"])
+        print(f"\n{row['session']}: peak {float(row['peak_freq_hz']):.3f} Hz, true {float(row['true_tremor_freq_hz']):.3f}")
+        assert abs(float(row["peak_freq_hz"]) - float(row["true_tremor_freq_hz"])) <= bin_hz, row["session"]
+
+
+def _band_rms_errors(demo_run: Path, condition: str) -> dict[str, float]:
+    return {row["session"]: float(row["band_rms_mm"]) / float(row["true_band_rms_mm"]) - 1
+            for row in _demo_table(demo_run) if row["condition"] == condition}
+
+
+@pytest.mark.slow
+def test_demo_manual_band_rms_within_10_percent_of_the_truth(demo_run):
+    errors = _band_rms_errors(demo_run, "manual")
+    print(f"\nmanual band RMS, measured against true: {errors}")
+    assert errors and all(abs(error) <= 0.10 for error in errors.values()), errors
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "the tool markers' depth noise: measured +164 % and +280 % on this 90-frame demo (+154 % and +216 % on the "
+    "300-frame one: 0.025 against 0.0099 mm, 0.025 against 0.0079 mm), the error being ~0.02 mm in z and "
+    "0.002-0.006 mm across, against a robot's true band RMS of ~0.01 mm (test_motion_e2e: a motionless instrument "
+    "reads 0.015 mm z)"))
+def test_demo_robot_band_rms_within_20_percent_of_the_truth(demo_run):
+    errors = _band_rms_errors(demo_run, "robot")
+    print(f"\nrobot band RMS, measured against true: {errors}")
+    assert errors and all(abs(error) <= 0.20 for error in errors.values()), errors
