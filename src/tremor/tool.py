@@ -247,6 +247,45 @@ def _neighbour_rotation(rotation, frames, information, window_frames):
     return Rotation.from_quat(result), total
 
 
+def _huber_system(predict, x, observed, group, n_groups, huber_px, whitening=None, step=1e-6):
+    """Gauss-Newton normal equations of independent parameter blocks, summed per block.
+
+    Parameters
+    ----------
+    predict : callable
+        (n_groups, d) parameters -> (k, 4) predicted pixels (left x, y, right x, y).
+    x : (n_groups, d) ndarray
+        Current parameters; the Jacobian is numerical, d + 1 calls of ``predict``.
+    observed : (k, 4) ndarray
+        Observed pixels.
+    group : (k,) int ndarray
+        Block of each observation.
+    huber_px : float
+        Each camera's residual beyond this is down-weighted (Huber).
+    whitening : (k, 4, 4) ndarray, optional
+        Applied to residual and Jacobian.
+
+    Returns
+    -------
+    hessian : (n_groups, d, d) ndarray
+    gradient : (n_groups, d) ndarray
+    """
+    predicted = predict(x)
+    size = x.shape[1]
+    residual = observed - predicted
+    jacobian = np.stack([(predict(x + step * np.eye(size)[c]) - predicted) / step for c in range(size)], axis=2)
+    if whitening is not None:
+        residual = np.einsum("kij,kj->ki", whitening, residual)
+        jacobian = np.einsum("kij,kjc->kic", whitening, jacobian)
+    norm = np.linalg.norm(residual.reshape(-1, 2, 2), axis=2)
+    weight = np.repeat(np.minimum(1.0, huber_px / np.maximum(norm, 1e-12)), 2, axis=1)
+    hessian = np.zeros((n_groups, size, size))
+    gradient = np.zeros((n_groups, size))
+    np.add.at(hessian, group, np.einsum("kri,kr,krj->kij", jacobian, weight, jacobian))
+    np.add.at(gradient, group, np.einsum("kri,kr,kr->ki", jacobian, weight, residual))
+    return hessian, gradient
+
+
 def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_left: np.ndarray,
                  tool_px_right: np.ndarray, tool_frame: np.ndarray, marker_index: np.ndarray, *, iterations: int = 5,
                  pixel_sigma_px: float = 0.2, huber_px: float = 0.6, rotation_prior_deg: float = 2.0,
@@ -343,20 +382,9 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
 
     def solve(whitening, prior, target):
         state = np.zeros((len(frames), 6))
-        step = 1e-6
         for _ in range(iterations):
-            predicted = predict(state)
-            residual = np.einsum("kij,kj->ki", whitening, observed - predicted)
-            # By hand rather than least_squares per frame (too slow on long videos): seven projections of all
-            # points, numerical Jacobian, one batched 6x6 solve per frame.
-            jacobian = np.stack([(predict(state + step * np.eye(6)[c]) - predicted) / step for c in range(6)], axis=2)
-            jacobian = np.einsum("kij,kjc->kic", whitening, jacobian)
-            size = np.linalg.norm(residual.reshape(-1, 2, 2), axis=2)
-            weight = np.repeat(np.minimum(1.0, huber_px / np.maximum(size, 1e-12)), 2, axis=1)
-            hessian = np.zeros((len(frames), 6, 6))
-            gradient = np.zeros((len(frames), 6))
-            np.add.at(hessian, frame, np.einsum("kri,kr,krj->kij", jacobian, weight, jacobian))
-            np.add.at(gradient, frame, np.einsum("kri,kr,kr->ki", jacobian, weight, residual))
+            # By hand rather than least_squares per frame (too slow on long videos): one batched 6x6 solve per frame.
+            hessian, gradient = _huber_system(predict, state, observed, frame, len(frames), huber_px, whitening)
             gradient -= np.einsum("fij,fj->fi", prior, state) - target
             state = state + np.linalg.solve(hessian + prior + 1e-9 * np.eye(6), gradient[..., None])[..., 0]
         return state, hessian
@@ -579,18 +607,9 @@ def _refine_model(model, rig, tool_px_left, tool_px_right, tool_frame, fitted, *
     def predict(points):
         return _project_pair(rig, np.einsum("kij,kj->ki", pose[:, :3, :3], points[marker]) + pose[:, :3, 3])
 
-    step = 1e-6
-    # By hand rather than least_squares per marker: three projections of all points and one 3x3 solve per marker.
+    # By hand rather than least_squares per marker: one batched 3x3 solve per marker.
     for _ in range(iterations):
-        predicted = predict(model)
-        residual = observed - predicted
-        jacobian = np.stack([(predict(model + step * np.eye(3)[c]) - predicted) / step for c in range(3)], axis=2)
-        size = np.linalg.norm(residual.reshape(-1, 2, 2), axis=2)
-        weight = np.repeat(np.minimum(1.0, huber_px / np.maximum(size, 1e-12)), 2, axis=1)
-        hessian = np.zeros((len(model), 3, 3))
-        gradient = np.zeros((len(model), 3))
-        np.add.at(hessian, marker, np.einsum("kri,kr,krj->kij", jacobian, weight, jacobian))
-        np.add.at(gradient, marker, np.einsum("kri,kr,kr->ki", jacobian, weight, residual))
+        hessian, gradient = _huber_system(predict, model, observed, marker, len(model), huber_px)
         seen = np.bincount(marker, minlength=len(model)) >= 2
         model[seen] += np.linalg.solve(hessian[seen], gradient[seen][..., None])[..., 0]
     return model
