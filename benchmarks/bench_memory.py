@@ -16,7 +16,7 @@ chunk: the only difference between them is their length.
 
 For each length the per-frame stage runs as the workflow runs it: one
 ``detection_chunk`` job per ``chunk_frames`` frames (config/config.yaml,
-default 1800; the frame ranges as ``common.smk: chunk_frames`` gives them),
+default 1800; the frame ranges of ``detection.chunk_ranges``, as the workflow),
 then the ``detections`` job that merges them, with config.yaml's
 ``detection`` parameters. For comparison, one ``detection_chunk`` job also
 covers the whole 5-minute video in one range (what ``chunk_frames`` >= its
@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import runpy
 import shutil
@@ -139,9 +138,9 @@ def _reencode(source: Path, target: Path, order: list[int], quality: int) -> Non
         raise io.InputError(f"{target}: {written} frames written, expected {len(order)}")
 
 
-def _prepare(folder: str, n_rendered: int, n_long: int) -> None:
-    """Child: simulate the session, write both pairs of videos and the config the jobs need."""
-    from tremor import io, simulate
+def _prepare(folder: str, n_rendered: int, n_long: int, chunk_frames: int) -> None:
+    """Child: simulate the session, write both pairs of videos and the config and chunks the jobs need."""
+    from tremor import detection, io, simulate
 
     root = Path(folder)
     session_dir, _ = simulate.simulate_session(root / "experiments", SESSION, condition="manual", seed=0,
@@ -156,9 +155,12 @@ def _prepare(folder: str, n_rendered: int, n_long: int) -> None:
             _reencode(session_dir / f"{side}_video.avi", target, _frame_order(n_rendered, n), quality)
             videos[name][side] = str(target)
     config = io.load_yaml(CONFIG)
+    chunk_frames = chunk_frames or config["chunk_frames"]
     meta = {"session_dir": str(session_dir), "videos": videos, "n_frames": {"short": n_rendered, "long": n_long},
-            "fps": io.video_info(videos["short"]["left"])["fps"],
-            "chunk_frames": config["chunk_frames"], "detection": config["detection"], "colour": config["colour"]}
+            "fps": io.video_info(videos["short"]["left"])["fps"], "chunk_frames": chunk_frames,
+            "chunks": {name: detection.chunk_ranges(n, chunk_frames) for name, n in (("short", n_rendered),
+                                                                                     ("long", n_long))},
+            "detection": config["detection"], "colour": config["colour"]}
     (root / "prepared.json").write_text(json.dumps(meta))
 
 
@@ -189,13 +191,6 @@ def _job(root: Path, name: str, rule: str, script: str | None, inputs: dict, out
     return peak, wall
 
 
-def _chunk_ranges(n_frames: int, size: int) -> list[dict]:
-    """As ``common.smk: chunk_frames``: ``[start, stop)`` per chunk, the last one to the video's end."""
-    count = max(1, math.ceil(n_frames / size))
-    return [{"start": index * size, "stop": None if index == count - 1 else (index + 1) * size}
-            for index in range(count)]
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=1800, help="frames rendered: the short video (30 fps)")
@@ -211,16 +206,15 @@ def main() -> None:
         if mode == "job":
             _run_job(*rest)
         else:
-            _prepare(rest[0], int(rest[1]), int(rest[2]))
+            _prepare(rest[0], int(rest[1]), int(rest[2]), int(rest[3]))
         return
     began = time.perf_counter()
     root = Path(tempfile.mkdtemp(prefix="bench_memory_"))
     rows = []
     try:
         print(f"scratch: {root}; {os.cpu_count()} cores, load {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
-        _, wall, _ = _child("prepare", str(root), str(args.frames), str(args.long_frames))
+        _, wall, _ = _child("prepare", str(root), str(args.frames), str(args.long_frames), str(args.chunk_frames or 0))
         meta = json.loads((root / "prepared.json").read_text())
-        chunk = args.chunk_frames or meta["chunk_frames"]
         print(f"simulated {args.frames} frames and wrote the {args.frames}- and {args.long_frames}-frame pairs: "
               f"{wall:.0f} s")
         markers = str(root / "results" / "markers.h5")
@@ -235,7 +229,7 @@ def main() -> None:
             videos, n_frames = meta["videos"][length], meta["n_frames"][length]
             labels[length] = label = f"{n_frames / meta['fps'] / 60:.3g} min"
             chunk_paths, peaks[length] = [], []
-            for index, frames in enumerate(_chunk_ranges(n_frames, chunk)):
+            for index, frames in enumerate(meta["chunks"][length]):
                 path = str(root / "results" / length / SESSION / "chunks" / f"detections_{index:04d}.h5")
                 peak, wall = _job(root, f"{length}_chunk{index:04d}", "detection_chunk", "detection_chunk.py",
                                   {"markers": markers, "left_video": videos["left"], "right_video": videos["right"]},
@@ -256,7 +250,7 @@ def main() -> None:
                                str(root / "results" / "unchunked" / "detections.h5"),
                                {"frames": {"start": 0, "stop": None}, "detection": meta["detection"]})
         rows.append((labels["long"], "detection_chunk, unchunked", f"0-{n_frames}", unchunked, wall))
-        print(f"chunk_frames={chunk}; detection params from {CONFIG.relative_to(REPO)}; each job a fresh "
+        print(f"chunk_frames={meta['chunk_frames']}; detection params from {CONFIG.relative_to(REPO)}; each job a fresh "
               f"OMP_NUM_THREADS=1 process")
         print(f"{'video':>8} {'job':<28} {'frames':>11} {'peak RSS MB':>12} {'wall s':>8}")
         for length, job, frames, peak, wall in rows:

@@ -139,6 +139,13 @@ def test_chunks_merge_to_the_whole_video_bit_for_bit(tmp_path, models, caplog):
         detection.merge_detections([chunks[1], chunks[2]], left, right)
 
 
+def test_chunk_ranges_cover_the_video_once():
+    assert detection.chunk_ranges(90, 40) == [{"start": 0, "stop": 40}, {"start": 40, "stop": 80},
+                                              {"start": 80, "stop": None}]
+    assert detection.chunk_ranges(80, 40) == [{"start": 0, "stop": 40}, {"start": 40, "stop": None}]
+    assert detection.chunk_ranges(None, 40) == detection.chunk_ranges(0, 40) == [{"start": 0, "stop": None}]
+
+
 def test_a_chunk_without_background_is_fine_but_a_video_without_is_not(tmp_path, models):
     blank = [disc_scene(BLUE, [])[0] for _ in range(4)]
     left = write_video(tmp_path / "left.avi", blank)

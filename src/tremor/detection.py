@@ -20,6 +20,7 @@ markers, at about a third more detection time.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Any, Mapping
@@ -510,6 +511,27 @@ def _check_found(detections: Mapping[str, Any], videos: Mapping[str, Path]) -> N
                 if kind == "background":
                     raise io.InputError(message + " (check the Background colour annotations)")
                 log.warning(message)
+
+
+def chunk_ranges(n_frames: int | None, chunk_frames: int) -> list[dict[str, int | None]]:
+    """The frame ranges of the per-frame stage's jobs.
+
+    Parameters
+    ----------
+    n_frames : int or None
+        Frames in the videos; None when not known yet (one job, to the end).
+    chunk_frames : int
+        Frames per job.
+
+    Returns
+    -------
+    list of dict
+        ``{"start", "stop"}`` per job, ``[start, stop)``; the last one's
+        ``stop`` is None, so that it reads to the videos' end.
+    """
+    count = 1 if n_frames is None else max(1, math.ceil(n_frames / chunk_frames))
+    return [{"start": index * chunk_frames, "stop": None if index == count - 1 else (index + 1) * chunk_frames}
+            for index in range(count)]
 
 
 def merge_detections(chunks: list[Mapping[str, Any]], left_video: str | Path, right_video: str | Path) -> dict[str, Any]:

@@ -3,12 +3,12 @@
 import ast
 import functools
 import json
-import math
 import os
 from pathlib import Path
 
 from snakemake.utils import validate
 
+from tremor import detection as tremor_detection
 from tremor import io as tremor_io
 from tremor import validate as session_check
 
@@ -138,23 +138,20 @@ def session_frames(session):
         return None  # the validation job reports it by name
 
 
-def _chunk_count(session):
-    frames = session_frames(session)
-    return 1 if frames is None else max(1, math.ceil(frames / config["chunk_frames"]))
+def _chunks(session):
+    return tremor_detection.chunk_ranges(session_frames(session), config["chunk_frames"])
 
 
 def detection_chunks(wildcards):
     """Input function: the per-frame stage of a session in chunks of chunk_frames frames."""
     pattern = result("chunks/detections_{chunk}.h5")
     return [pattern.format(session=wildcards.session, chunk=f"{index:04d}")
-            for index in range(_chunk_count(wildcards.session))]
+            for index in range(len(_chunks(wildcards.session)))]
 
 
 def chunk_frames(wildcards):
     """Param: the frame range [start, stop) of one chunk; the last one reads to the video's end."""
-    index, size = int(wildcards.chunk), config["chunk_frames"]
-    last = index == _chunk_count(wildcards.session) - 1
-    return {"start": index * size, "stop": None if last else (index + 1) * size}
+    return _chunks(wildcards.session)[int(wildcards.chunk)]
 
 
 def result(name):
