@@ -58,6 +58,7 @@ background:
   gate_px: 25.0                   # search radius around each predicted marker, px
   min_markers: 3                  # fewer markers seen in both cameras: frame not fitted
   max_rms_px: 1.5                 # a fit with a larger reprojection RMS is rejected
+  max_unseen: 2                   # markers of background.marker_count that may never be seen (hidden all session): NaN
 
 bundle:
   window: 500                     # frames solved together (memory only: with the shared structure fixed, frames are independent)

@@ -233,8 +233,27 @@ def test_large_bump_recovers_by_reinitialising(session, fitted):
 
 
 def test_no_frame_shows_all_markers_is_an_input_error(session):
-    with pytest.raises(io.InputError, match=r"no frame shows all 16 .*at most 1[5-9] \(frame \d+\)"):
-        background.build_template(session["rig"], session["detections"], 16)
+    with pytest.raises(io.InputError, match=r"no frame shows all 18 .*at most 1[5-9] \(frame \d+\)"):
+        background.build_template(session["rig"], session["detections"], 18)
+
+
+def test_a_marker_never_seen_is_nan_and_the_others_are_placed(session, fitted):
+    """The instrument can hide a marker for a whole session: up to ``max_unseen`` markers are NaN, with a warning."""
+    with pytest.warns(UserWarning, match="1 of the 16 background markers .* never seen"):
+        template, info = background.build_template(session["rig"], session["detections"], 16)
+    assert template.shape == (16, 3) and np.isnan(template[15]).all() and np.isfinite(template[:15]).all()
+    assert info["seen_fraction"].shape == (16,) and info["seen_fraction"][15] == 0
+    np.testing.assert_allclose(template[:15], fitted["template"], atol=1e-9)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = background.fit_background(session["rig"], session["detections"], template)
+    for name in ("background", "background_px_left", "background_fitted"):
+        assert np.isnan(result[name][:, 15]).all()
+        np.testing.assert_allclose(result[name][:, :15], fitted["result"][name], atol=1e-9)
+    assert not result["background_observed_left"][:, 15].any()
+    too_many = r"17 background markers expected.* only 15 rigidly consistent.*\(16 needed, background.max_unseen"
+    with pytest.raises(io.InputError, match=too_many):
+        background.build_template(session["rig"], session["detections"], 17, max_unseen=1)
 
 
 def test_background_never_fitted_is_flagged_not_crashed(session, fitted):
@@ -284,8 +303,8 @@ def test_template_from_frames_that_each_miss_markers():
     fitted = np.linalg.norm(result["background_fitted"][ok] - occluded["truth"][ok][:, order], axis=2)
     assert np.max(fitted) < 0.15 and np.median(fitted) < 0.05
     # The markers' count is still checked against what the frames agree on, both ways.
-    with pytest.raises(io.InputError, match=r"16 background markers expected.* only 15 rigidly consistent"):
-        background.build_template(occluded["rig"], occluded["detections"], 16)
+    with pytest.raises(io.InputError, match=r"18 background markers expected.* only 15 rigidly consistent"):
+        background.build_template(occluded["rig"], occluded["detections"], 18)
     with pytest.raises(io.InputError, match=r"14 background markers expected.* 15 rigidly consistent"):
         background.build_template(occluded["rig"], occluded["detections"], 14)
 

@@ -332,6 +332,7 @@ def build_template(
     min_matches: int = 4,
     min_spacing_mm: float = 2.5,
     min_seen_fraction: float = 0.1,
+    max_unseen: int = 2,
     kind: str = "background",
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """The background markers' 3D layout, from frames that each show some of them.
@@ -388,11 +389,16 @@ def build_template(
         A marker must be seen in at least this fraction of the frames used
         (the instrument may hide it in the others); and only
         ``marker_count`` clusters may be.
+    max_unseen : int
+        Up to this many of the ``marker_count`` markers may be missing (the
+        instrument can hide one for a whole session): their template rows
+        are NaN, with a warning.
 
     Returns
     -------
     template : (marker_count, 3) ndarray
-        mm, left-camera coordinates of the reference frame.
+        mm, left-camera coordinates of the reference frame; NaN rows, last,
+        for markers never seen.
     info : dict
         ``reference_frame`` (-1 for ``reference_px``), ``frames_used`` (list,
         the frames clustered and averaged), ``frames_tracked`` (int),
@@ -407,7 +413,8 @@ def build_template(
     io.InputError
         When no frame shows ``min_matches`` markers (not all in one row) in
         both cameras, or not exactly ``marker_count`` rigidly consistent
-        markers are seen in ``min_seen_fraction`` of the frames used.
+        markers are seen in ``min_seen_fraction`` of the frames used (up to
+        ``max_unseen`` fewer are allowed).
     """
     n_frames = frame_count(detections)
     left = _FrameBlobs(rig, detections, "left", kind, n_frames)
@@ -455,14 +462,16 @@ def build_template(
         if all(np.linalg.norm(centre[c] - centre[k]) > min_spacing_mm for k in kept):
             kept.append(c)
     ranked, fraction, centre = clusters[kept], support[kept], centre[kept]
-    if len(ranked) < marker_count or fraction[marker_count - 1] < min_seen_fraction:
+    n_seen = min(int((fraction >= min_seen_fraction).sum()), marker_count)
+    if n_seen < marker_count - max_unseen or n_seen < max(min_matches, 3):
         consistent = int((fraction >= min_seen_fraction).sum())
         none_whole = f"; no frame shows all {marker_count} in both cameras (stereo pairs seen: {seen})" \
             if best_count < marker_count else ""
         raise io.InputError(
             f"detections: {marker_count} background markers expected (background.marker_count in session.yaml), "
             f"but over {len(used)} frames only {consistent} rigidly consistent markers are seen in "
-            f"{min_seen_fraction:.0%} of them or more (most seen: "
+            f"{min_seen_fraction:.0%} of them or more ({marker_count - max_unseen} needed, background.max_unseen in "
+            f"the config; most seen: "
             f"{', '.join(f'{v:.0%}' for v in fraction[:marker_count + 1])}){none_whole}; check "
             "background.marker_count or provide Color_Markers/Background/template_left.png and template_right.png")
     if len(ranked) > marker_count and fraction[marker_count] >= min_seen_fraction:
@@ -471,9 +480,14 @@ def build_template(
             f"but over {len(used)} frames {int((fraction >= min_seen_fraction).sum())} rigidly consistent markers "
             f"are seen in {min_seen_fraction:.0%} of them or more (most seen: "
             f"{', '.join(f'{v:.0%}' for v in fraction[:marker_count + 1])}); check background.marker_count")
-    order = np.argsort(np.linalg.norm(centre[:marker_count] - layout.mean(0), axis=1), kind="stable")
-    markers, template = ranked[:marker_count][order], centre[:marker_count][order]
-    frames = np.full((len(used), marker_count, 3), np.nan)
+    if n_seen < marker_count:
+        warnings.warn(
+            f"detections: {marker_count - n_seen} of the {marker_count} background markers (background.marker_count "
+            f"in session.yaml) are never seen rigidly over {len(used)} frames (hidden all session?); they are NaN "
+            "in every frame", stacklevel=2)
+    order = np.argsort(np.linalg.norm(centre[:n_seen] - layout.mean(0), axis=1), kind="stable")
+    markers, template = ranked[:n_seen][order], centre[:n_seen][order]
+    frames = np.full((len(used), n_seen, 3), np.nan)
     row = np.searchsorted(used, frame_of)
     for column, c in enumerate(markers):
         # Nearest first, so that of two blobs of one marker in one frame the nearer is kept.
@@ -489,10 +503,12 @@ def build_template(
     residual = np.linalg.norm(frames - template, axis=2)
     rms = float(np.sqrt(np.nanmean(residual ** 2)))
     # The template stays in the layout's coordinates up to the Procrustes rounds' small drift.
-    start_pose = poses[tracked[0]] @ rigid.fit_rigid(template, centre[:marker_count][order])
-    return template, {"reference_frame": reference_frame, "frames_used": used.tolist(),
-                      "frames_tracked": len(tracked), "seen_fraction": fraction[:marker_count][order],
-                      "rms_mm": rms, "depth_mm": float(depth_mm), "start_pose": start_pose}
+    start_pose = poses[tracked[0]] @ rigid.fit_rigid(template, centre[:n_seen][order])
+    unseen = np.full((marker_count - n_seen, 3), np.nan)
+    seen_fraction = np.concatenate([fraction[:n_seen][order], np.zeros(marker_count - n_seen)])
+    info = {"reference_frame": reference_frame, "frames_used": used.tolist(), "frames_tracked": len(tracked),
+            "seen_fraction": seen_fraction, "rms_mm": rms, "depth_mm": float(depth_mm), "start_pose": start_pose}
+    return np.concatenate([template, unseen]), info
 
 
 def _track_reference(layout, points, start, reference, pose, *, gate_mm, tolerance_mm, min_matches):
@@ -604,9 +620,13 @@ def fit_background(
         (n_frames, m) bool; ``background_fitted`` (n_frames, m, 3) the posed
         template; ``background_pose`` (n_frames, 4, 4) template -> frame;
         ``background_fit_ok`` (n_frames,) bool; ``background_rms_px``
-        (n_frames,). NaN where the fit failed.
+        (n_frames,). NaN where the fit failed, and for the template's NaN
+        rows (markers never seen).
     """
     template = np.asarray(template, dtype=float)
+    known = np.isfinite(template).all(1)
+    # A marker never seen while the template was built has no place to fit: it stays NaN in every frame.
+    template = template[known]
     m = len(template)
     n_frames = frame_count(detections)
     left = _FrameBlobs(rig, detections, "left", kind, n_frames)
@@ -662,13 +682,20 @@ def fit_background(
             f"fewer than {min_markers} markers found in both cameras there: those frames are NaN",
             stacklevel=2,
         )
-    return {
+    per_marker = {
         "background": background.reshape(n_frames, m, 3),
         "background_px_left": px["left"][0],
         "background_px_right": px["right"][0],
         "background_observed_left": px["left"][1],
         "background_observed_right": px["right"][1],
         "background_fitted": fitted,
+    }
+    for name, values in per_marker.items():
+        every = np.full((n_frames, len(known)) + values.shape[2:], False if values.dtype == bool else np.nan)
+        every[:, known] = values
+        per_marker[name] = every
+    return {
+        **per_marker,
         "background_pose": poses,
         "background_fit_ok": ok,
         "background_rms_px": rms,
@@ -761,6 +788,7 @@ def locate_markers(
     template_frames: int = 40,
     track_gate_mm: float = 1.5,
     min_seen_fraction: float = 0.1,
+    max_unseen: int = 2,
     gate_px: float = 25.0,
     tight_gate_px: float = 3.0,
     reject_px: float = 1.5,
@@ -804,7 +832,8 @@ def locate_markers(
         template, info = build_template(rig, detections, marker_count, reference_px=reference_px,
                                         max_frames=template_frames, max_epipolar_px=max_epipolar_px,
                                         tolerance_mm=tolerance_mm, depth_mm=depth_mm, depth_gate_mm=depth_gate_mm,
-                                        track_gate_mm=track_gate_mm, min_seen_fraction=min_seen_fraction)
+                                        track_gate_mm=track_gate_mm, min_seen_fraction=min_seen_fraction,
+                                        max_unseen=max_unseen)
         start_pose = info["start_pose"]
     points = fit_background(rig, detections, template, gate_px=gate_px, tight_gate_px=tight_gate_px,
                             reject_px=reject_px, min_markers=min_markers, min_markers_fresh=min_markers_fresh,

@@ -381,7 +381,9 @@ def marker_distances_figure(
             ax.text(*point, f" {index}", color="tab:blue", fontsize=8)
     _label3d(ax)
     _equal_aspect(ax, markers)
-    ax.set_title("triangulated background markers and adjacent distances (mm)", fontsize=10)
+    placed = int(np.isfinite(markers).all(axis=1).sum())
+    missing = f" ({placed} of {len(markers)} placed)" if placed < len(markers) else ""
+    ax.set_title(f"triangulated background markers and adjacent distances (mm){missing}", fontsize=10)
     ax = fig.add_subplot(grid[1])
     true = None if true_markers is None else np.array(
         [np.linalg.norm(true_markers[i] - true_markers[j]) for i, j in adjacent_pairs(true_markers)])

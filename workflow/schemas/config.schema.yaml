@@ -78,6 +78,7 @@ properties:
       gate_px: {type: number, exclusiveMinimum: 0}
       min_markers: {type: integer, minimum: 3}
       max_rms_px: {type: number, exclusiveMinimum: 0}
+      max_unseen: {type: integer, minimum: 0}
   bundle:
     type: object
     additionalProperties: false
