@@ -25,12 +25,13 @@ SEED = 1
 FPS = 30.0
 
 # What limits the instrument today (measured on this session, poses and model fitted on the pixels, each marker
-# weighed by its own scatter): the truth centroid is that of all 5 markers but one is never seen in both cameras, so
+# weighed by its own scatter): the truth centroid is that of all 5 markers but one is never detected (turned away), so
 # even a perfect fit of the 4 seen ones is far from it after one rigid alignment (the tool rolls -71..40 deg); and
 # the detected tool blob centres scatter 0.1-1.5 px about the truth blobs (most for oblique markers).
 TOOL_MODEL_FAILS = (
-    "tool: model of 4 of 5 markers (one is never seen in both cameras, and the true centroid of the other 4 is "
-    "itself 0.109 mm RMS from tool_centroid after alignment); measured RMSE 0.145 mm after alignment (0.500 "
+    "tool: model of 4 of 5 markers (the fifth is never detected in either camera: at most 0.55 of it is visible, "
+    "turned away, in frames 72-89 only; 0 blobs left, 1 right; and the true centroid of the other 4 is itself "
+    "0.109 mm RMS from tool_centroid after alignment); measured RMSE 0.144 mm after alignment (0.500 "
     "unaligned); matched points, none of them the second instrument's, up to 0.75 mm from their marker "
     "(triangulation depth error)")
 

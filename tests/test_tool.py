@@ -213,7 +213,7 @@ def _band_rms_per_axis(xyz, n=250):
 @pytest.mark.xfail(strict=True, reason=(
     "issue 6 target 0.01 mm is below the physics bound: 0.1 px centre noise -> 0.14 px disparity -> ~0.074 mm depth "
     "per marker at 185 mm, /sqrt(5) markers, *sqrt(8/15) band -> ~0.024 mm (more when markers hide). Measured "
-    "stabilised [0.0040 0.0042 0.0263] mm per axis, z being the depth noise (without compensation [0.0184 0.0051 "
+    "stabilised [0.0040 0.0042 0.0264] mm per axis, z being the depth noise (without compensation [0.0184 0.0051 "
     "0.0266])"))
 def test_noise_floor_motionless_instrument(moving):
     data = tool_scene(moving=False)
@@ -286,3 +286,21 @@ def test_roll_is_not_held_to_the_warm_start(moving):
     error = _band_rms_per_axis(refined[:, :3, 3] - poses[:, :3, 3], n=len(poses))
     print(f"\ncentroid of dots nearly on the shaft's line, 4-12 Hz band RMS error per axis {np.round(error, 4)} mm")
     assert (error[:2] <= 0.0035).all()
+
+
+def test_model_and_poses_fitted_together(moving):
+    # Dots nearly on the shaft's line: re-fitting the markers with the poses held (their rolls 8 degrees off) and
+    # the poses with the markers held, in turn, left the markers 0.01-0.03 mm off on these exact pixels (0.07 and 0.10
+    # mm RMS on two rendered sessions' exact pixels); fitted together they land on the instrument.
+    body, poses, warm, px_left, px_right, frame, marker = shaft_scene(moving["rig"])
+    rng = np.random.default_rng(4)
+    start = body + rng.normal(0, 0.1, body.shape)
+    fitted = {"pose": warm, "marker_index": marker, "n_markers_used": np.full(len(poses), 3)}
+    points = np.einsum("kij,kj->ki", poses[frame, :3, :3], body[marker]) + poses[frame, :3, 3]
+    for name, left, right, bound in (("exact", moving["rig"].project(points, "left"),
+                                      moving["rig"].project(points, "right"), 0.001),
+                                     ("0.1 px noise", px_left, px_right, 0.01)):
+        model = tool._refine_model(start, moving["rig"], left, right, frame, fitted)
+        error = np.linalg.norm(apply(fit_rigid(model, body), model) - body, axis=1)
+        print(f"\nmodel from {name} pixels, error per marker {np.round(error, 4)} mm")
+        assert error.max() <= bound

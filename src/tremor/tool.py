@@ -13,8 +13,10 @@ aligns the pair: the roll about the pair's axis, which two points cannot
 give, is kept from the previous frame.
 
 Given the rig and each point's pixels, every pose is then refined on the
-matched markers' pixels in both cameras, and the model's markers likewise:
-a triangulated point is far less certain in depth than across (the
+matched markers' pixels in both cameras, and the model's markers are fitted
+to them together with the poses of the frames of three or more markers (a
+bundle adjustment: fitted in turn, markers and rolls trade errors): a
+triangulated point is far less certain in depth than across (the
 baseline is short against the working distance), and pixel residuals weigh
 each direction by what the cameras actually see; each marker is weighed by
 the scatter of its own residuals over the session (a dot seen obliquely has
@@ -247,19 +249,17 @@ def _neighbour_rotation(rotation, frames, information, window_frames):
     return Rotation.from_quat(result), total
 
 
-def _huber_system(predict, x, observed, group, n_groups, huber_px, whitening=None, step=1e-6):
-    """Gauss-Newton normal equations of independent parameter blocks, summed per block.
+def _linearise(predict, x, observed, huber_px, whitening=None, step=1e-6):
+    """Residual, numerical Jacobian and Huber weights of observations that each depend on one parameter block.
 
     Parameters
     ----------
     predict : callable
         (n_groups, d) parameters -> (k, 4) predicted pixels (left x, y, right x, y).
     x : (n_groups, d) ndarray
-        Current parameters; the Jacobian is numerical, d + 1 calls of ``predict``.
+        Current parameters; d + 1 calls of ``predict`` (all blocks perturbed at once).
     observed : (k, 4) ndarray
         Observed pixels.
-    group : (k,) int ndarray
-        Block of each observation.
     huber_px : float
         Each camera's residual beyond this is down-weighted (Huber).
     whitening : (k, 4, 4) ndarray, optional
@@ -267,18 +267,35 @@ def _huber_system(predict, x, observed, group, n_groups, huber_px, whitening=Non
 
     Returns
     -------
-    hessian : (n_groups, d, d) ndarray
-    gradient : (n_groups, d) ndarray
+    residual : (k, 4) ndarray
+    jacobian : (k, 4, d) ndarray
+    weight : (k, 4) ndarray
     """
     predicted = predict(x)
-    size = x.shape[1]
     residual = observed - predicted
-    jacobian = np.stack([(predict(x + step * np.eye(size)[c]) - predicted) / step for c in range(size)], axis=2)
+    jacobian = np.stack([(predict(x + step * np.eye(x.shape[1])[c]) - predicted) / step for c in range(x.shape[1])],
+                        axis=2)
     if whitening is not None:
         residual = np.einsum("kij,kj->ki", whitening, residual)
         jacobian = np.einsum("kij,kjc->kic", whitening, jacobian)
     norm = np.linalg.norm(residual.reshape(-1, 2, 2), axis=2)
     weight = np.repeat(np.minimum(1.0, huber_px / np.maximum(norm, 1e-12)), 2, axis=1)
+    return residual, jacobian, weight
+
+
+def _huber_system(predict, x, observed, group, n_groups, huber_px, whitening=None):
+    """Gauss-Newton normal equations of independent parameter blocks, summed per block.
+
+    Parameters are those of :func:`_linearise`; ``group`` (k,) is each
+    observation's block.
+
+    Returns
+    -------
+    hessian : (n_groups, d, d) ndarray
+    gradient : (n_groups, d) ndarray
+    """
+    residual, jacobian, weight = _linearise(predict, x, observed, huber_px, whitening)
+    size = x.shape[1]
     hessian = np.zeros((n_groups, size, size))
     gradient = np.zeros((n_groups, size))
     np.add.at(hessian, group, np.einsum("kri,kr,krj->kij", jacobian, weight, jacobian))
@@ -488,7 +505,9 @@ def learn_tool_model(
     grow_min_frames : int
         Frames such a gathering must span.
     refinements : int
-        Passes of tracking, averaging in the model's coordinates and growing.
+        Passes of tracking, averaging in the model's coordinates and growing;
+        while markers are still being added, one more pass after each that
+        added one (up to ``marker_count`` more).
     rig : StereoRig, optional
         With ``tool_px_left`` and ``tool_px_right``: poses and marker positions
         are refined on the pixels (see :func:`track_tool`).
@@ -529,16 +548,22 @@ def learn_tool_model(
     model = tool_xyz[in_group & (tool_frame == seed_frame)]
     model = model - model.mean(0)
     pixels = dict(rig=rig, tool_px_left=tool_px_left, tool_px_right=tool_px_right) if rig is not None else {}
-    for _ in range(refinements):
+    passes, grown = 0, False
+    # A marker added in the last pass is matched and fitted only by a further one; markers seen mostly in pairs
+    # are added one pass at a time.
+    while passes < refinements or (grown and passes < refinements + (marker_count or 0)):
+        passes += 1
         fitted = track_tool(model, tool_xyz, tool_frame, n_frames, T_to_first=T_to_first, gate_mm=gate_mm,
                             max_gap=0, start_frame=seed_frame, **pixels)
         model = _model_from_poses(model, tool_xyz, tool_frame, fitted, min_markers=3)
+        before = len(model)
         if marker_count is not None and len(model) < marker_count:
             # Frames posed from a pair carry its roll from the previous frame: their points land off the marker.
             for posed_from in (3, 2):
                 model = _grow_model(model, tool_xyz, tool_frame, track, fitted, gate_mm=gate_mm,
                                     cluster_mm=grow_cluster_mm, min_frames=grow_min_frames, max_markers=marker_count,
                                     min_markers=posed_from)
+        grown = len(model) > before
         if rig is not None:
             model = _refine_model(model, rig, tool_px_left, tool_px_right, tool_frame, fitted)
         model = model - model.mean(0)
@@ -595,23 +620,105 @@ def _grow_model(model, tool_xyz, tool_frame, track, fitted, *, gate_mm, cluster_
     return model
 
 
-def _refine_model(model, rig, tool_px_left, tool_px_right, tool_frame, fitted, *, iterations=3, huber_px=0.6):
-    """Each marker's model position re-fitted to its pixels in both cameras over the posed frames (Gauss-Newton)."""
-    use = (fitted["marker_index"] >= 0) & np.isfinite(fitted["pose"][tool_frame]).all((1, 2))
+def _refine_model(model, rig, tool_px_left, tool_px_right, tool_frame, fitted, *, iterations=8, huber_px=0.6,
+                  pixel_sigma_px=0.2, prior_mm=0.5):
+    """The model's markers and the poses of frames of three or more markers, fitted together to their pixels.
+
+    A bundle adjustment (Levenberg-Marquardt, Huber, the poses eliminated by
+    their Schur complement). Re-fitting the markers with the poses held and
+    the poses with the markers held, in turn, converges slowly: the roll about
+    the shaft is weakly given by dots nearly on its line, and the markers'
+    errors and the rolls' trade against each other; on rendered sessions'
+    exact pixels that left the markers 0.07-0.10 mm RMS off, the joint fit
+    0.0002 mm. Each marker is held loosely to where it starts (``prior_mm``,
+    weighed as one observation of ``pixel_sigma_px`` noise): that fixes the
+    set's own frame, free otherwise, and keeps a marker seen from few
+    directions from running along its line of sight. The poses found are
+    not returned: :func:`track_tool` fits them again with the new model.
+
+    Parameters
+    ----------
+    model : (m, 3) ndarray
+        Start, model coordinates, mm.
+    rig : StereoRig
+    tool_px_left, tool_px_right : (k, 2) ndarray
+        Each point's detected (distorted) pixel in each camera.
+    tool_frame : (k,) int ndarray
+    fitted : dict
+        :func:`track_tool`'s result: ``pose`` (the start), ``marker_index``,
+        ``n_markers_used``.
+    iterations : int
+    huber_px, pixel_sigma_px : float
+        As :func:`refine_poses`.
+    prior_mm : float
+
+    Returns
+    -------
+    (m, 3) ndarray
+        Marker positions, model coordinates, mm.
+    """
+    pose = fitted["pose"]
+    use = (fitted["marker_index"] >= 0) & np.isfinite(pose[tool_frame]).all((1, 2))
     use &= (fitted["n_markers_used"] >= 3)[tool_frame]
-    marker = fitted["marker_index"][use]
-    pose = fitted["pose"][tool_frame[use]]
-    observed = np.hstack([tool_px_left[use], tool_px_right[use]])
+    use &= np.isfinite(tool_px_left).all(1) & np.isfinite(tool_px_right).all(1)
     model = np.array(model, dtype=float)
+    if not use.any():
+        return model
+    frames, frame = np.unique(tool_frame[use], return_inverse=True)
+    marker = fitted["marker_index"][use]
+    observed = np.hstack([tool_px_left[use], tool_px_right[use]])
+    n_frames, n_markers = len(frames), len(model)
+    rotation0, translation0 = Rotation.from_matrix(pose[frames, :3, :3]), pose[frames, :3, 3]
+    seen = np.repeat(np.bincount(marker, minlength=n_markers) >= 2, 3)
+    start = model.copy()
+    strength = (pixel_sigma_px / prior_mm) ** 2
+    state = np.zeros((n_frames, 6))
 
-    def predict(points):
-        return _project_pair(rig, np.einsum("kij,kj->ki", pose[:, :3, :3], points[marker]) + pose[:, :3, 3])
+    def project(state, points):
+        rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
+        return _project_pair(rig, rotation[frame].apply(points[marker]) + translation0[frame] + state[frame, 3:])
 
-    # By hand rather than least_squares per marker: one batched 3x3 solve per marker.
+    def cost(state, model):
+        norm = np.linalg.norm((observed - project(state, model)).reshape(-1, 2, 2), axis=2)
+        robust = np.where(norm <= huber_px, norm ** 2, 2 * huber_px * norm - huber_px ** 2).sum()
+        return robust + strength * np.sum((model - start) ** 2)
+
+    # Levenberg-Marquardt: a frame's roll is weakly given, and plain Gauss-Newton steps overshoot it.
+    damping, current = 1e-3, cost(state, model)
     for _ in range(iterations):
-        hessian, gradient = _huber_system(predict, model, observed, marker, len(model), huber_px)
-        seen = np.bincount(marker, minlength=len(model)) >= 2
-        model[seen] += np.linalg.solve(hessian[seen], gradient[seen][..., None])[..., 0]
+        residual, jf, weight = _linearise(lambda x: project(x, model), state, observed, huber_px)
+        _, jm, _ = _linearise(lambda x: project(state, x), model, observed, huber_px)
+        h_ff = np.zeros((n_frames, 6, 6))
+        g_f = np.zeros((n_frames, 6))
+        np.add.at(h_ff, frame, np.einsum("kri,kr,krj->kij", jf, weight, jf))
+        np.add.at(g_f, frame, np.einsum("kri,kr,kr->ki", jf, weight, residual))
+        h_fm = np.zeros((n_frames, n_markers, 6, 3))
+        np.add.at(h_fm, (frame, marker), np.einsum("kri,kr,krj->kij", jf, weight, jm))
+        h_fm = h_fm.transpose(0, 2, 1, 3).reshape(n_frames, 6, 3 * n_markers)
+        h_mm = np.zeros((3 * n_markers, 3 * n_markers))
+        g_m = np.zeros((n_markers, 3))
+        blocks = np.zeros((n_markers, 3, 3))
+        np.add.at(blocks, marker, np.einsum("kri,kr,krj->kij", jm, weight, jm))
+        np.add.at(g_m, marker, np.einsum("kri,kr,kr->ki", jm, weight, residual))
+        for j in range(n_markers):
+            h_mm[3 * j:3 * j + 3, 3 * j:3 * j + 3] = blocks[j]
+        h_mm += strength * np.eye(3 * n_markers)
+        g_m = g_m.ravel() - strength * (model - start).ravel()
+        for _ in range(10):
+            h_ff_inv = np.linalg.inv(h_ff + damping * np.einsum("fii->fi", h_ff)[:, :, None] * np.eye(6))
+            schur = h_mm + damping * np.diag(np.diag(h_mm)) - np.einsum("fai,fab,fbj->ij", h_fm, h_ff_inv, h_fm)
+            rhs = g_m - np.einsum("fai,fab,fb->i", h_fm, h_ff_inv, g_f)
+            step = np.zeros(3 * n_markers)
+            step[seen] = np.linalg.solve(schur[np.ix_(seen, seen)], rhs[seen])
+            trial_state = state + np.einsum("fab,fb->fa", h_ff_inv, g_f - np.einsum("fai,i->fa", h_fm, step))
+            trial_model = model + step.reshape(n_markers, 3)
+            trial = cost(trial_state, trial_model)
+            if trial < current:
+                state, model, current, damping = trial_state, trial_model, trial, damping / 3
+                break
+            damping *= 4
+        else:
+            break
     return model
 
 
