@@ -40,6 +40,33 @@ def test_posterior_separates_marker_from_surround():
     assert len(model.bic) == 6 and model.n_components == model.bic_components[np.argmin(model.bic)]
 
 
+def test_a_second_instruments_unannotated_markers_do_not_teach_the_background(monkeypatch):
+    """The annotator marks the tracked instrument's markers only; a second one's, of the same colour, stay unmasked.
+
+    They are found as marker-coloured dots outside the masks and left out of
+    the non-marker pixels; kept in, they halve the marker's posterior.
+    """
+    green = (60, 170, 40)
+    second = [(100, 200), (160, 150), (240, 60)]
+    scenes = [disc_scene(green, CENTRES + second, radius=5, seed=seed) for seed in range(3)]
+    # Masks of the first instrument's discs only.
+    annotated = [mask & (disc_scene(green, CENTRES, radius=5, seed=seed)[1]) for seed, (_, mask) in enumerate(scenes)]
+    images = [image for image, _ in scenes]
+
+    def second_posterior(model):
+        prob = colour.probability_image(model, images[0])
+        return float(np.median([prob[y - 2:y + 3, x - 2:x + 3] for x, y in second]))
+
+    fitted = second_posterior(colour.fit_colour_model(images, annotated))
+    everything = second_posterior(colour.fit_colour_model(images, [mask for _, mask in scenes]))
+    keep_all = colour._without_unannotated_markers
+    monkeypatch.setattr(colour, "_without_unannotated_markers",
+                        lambda *args, **kwargs: keep_all(*args, **{**kwargs, "value_margin": np.inf}))
+    unguarded = second_posterior(colour.fit_colour_model(images, annotated))
+    assert fitted >= 0.95 * everything
+    assert unguarded < 0.8 * everything, "the scene no longer shows the contamination this guards against"
+
+
 def test_marker_spread_admits_nearby_colours_only():
     # The annotated disc spans hue 109-111: a new frame's JPEG noise reaches a
     # few hue steps further, a colour 7 steps away is another colour.

@@ -230,6 +230,54 @@ def shape_measures(xs: np.ndarray, ys: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(high / low)), float(len(xs) / (4 * np.pi * np.sqrt(low * high)))
 
 
+def _without_unannotated_markers(images, masks, marker_gmm, marker_hsv, value_min, limits, kernel, spread,
+                                 typical_quantile=0.2, value_margin=0.8):
+    """Non-marker HSV pixels of the annotated images, less the blobs that look like unannotated markers.
+
+    An annotator marks the instrument being tracked; a second instrument's
+    markers of the same colour, left unmasked, would teach the non-marker
+    model the marker's colour and halve its posterior. A blob counts as such
+    a marker when its pixels have a colour as typical of the marker mixture
+    as 1 - ``typical_quantile`` of the annotated marker pixels, a median
+    brightness (HSV value) at least ``value_margin`` times theirs, and an
+    annotated marker's area and shape (``limits``: area_min, area_max,
+    max_elongation, min_fill); tissue of a similar hue is diffuse, not a dot.
+
+    Returns
+    -------
+    other_hsv : (n, 3) uint8
+        The pixels the non-marker histogram is made of.
+    unannotated : int
+        Blobs left out.
+    """
+    hue, saturation = np.meshgrid(np.arange(N_HUE), np.arange(N_SAT), indexing="ij")
+    covariances = marker_gmm.covariances_ + spread**2 * np.eye(2)
+    density = _mixture_density(marker_gmm.means_, covariances, marker_gmm.weights_,
+                               disc_features(hue.ravel(), saturation.ravel())).reshape(N_HUE, N_SAT)
+    bright = marker_hsv[marker_hsv[:, 2] >= value_min]
+    typical = density >= np.quantile(density[bright[:, 0], bright[:, 1]], typical_quantile)
+    # The posterior ignores brightness, this test does not: a shaded instrument of the marker's hue is no marker.
+    value_typical = value_margin * float(np.median(marker_hsv[:, 2]))
+    area_min, area_max, max_elongation, min_fill = limits
+    other, unannotated = [], 0
+    for image, mask in zip(images, masks):
+        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+        near = cv2.dilate(mask.astype(np.uint8), kernel) > 0
+        candidate = typical[hsv[..., 0], hsv[..., 1]] & (hsv[..., 2] >= value_min) & ~near
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(candidate.astype(np.uint8), connectivity=8)
+        left_out = np.zeros(n, bool)
+        for label in range(1, n):
+            if area_min <= stats[label, cv2.CC_STAT_AREA] <= area_max:
+                ys, xs = np.nonzero(labels == label)
+                elongation, fill = shape_measures(xs, ys)
+                left_out[label] = (elongation <= max_elongation and fill >= min_fill
+                                   and np.median(hsv[ys, xs, 2]) >= value_typical)
+        unannotated += int(left_out.sum())
+        near |= cv2.dilate(left_out[labels].astype(np.uint8), kernel) > 0
+        other.append(hsv[~near])
+    return np.concatenate(other), unannotated
+
+
 def fit_colour_model(
     images: list[np.ndarray],
     masks: list[np.ndarray],
@@ -295,24 +343,18 @@ def fit_colour_model(
     ColourModel
     """
     rng = np.random.default_rng(seed)
-    marker_hsv, other_hsv, shapes = [], [], []
+    marker_hsv, shapes = [], []
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * mask_margin_px + 1,) * 2)
     for image, mask in zip(images, masks):
-        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
-        near = cv2.dilate(mask.astype(np.uint8), kernel) > 0
-        marker_hsv.append(hsv[mask])
-        other_hsv.append(hsv[~near])
+        marker_hsv.append(cv2.cvtColor(image, cv2.COLOR_BGR2HSV)[mask])
         shapes.append(_blob_shapes(mask))
     marker_hsv = np.concatenate(marker_hsv)
-    other_hsv = np.concatenate(other_hsv)
     shapes = np.concatenate(shapes)
 
     histogram = np.zeros((N_HUE, N_SAT))
     np.add.at(histogram, (marker_hsv[:, 0], marker_hsv[:, 1]), 1)
     value_min = value_margin * float(np.quantile(marker_hsv[:, 2], value_quantile))
     bright_marker = marker_hsv[marker_hsv[:, 2] >= value_min]
-    bright_other = other_hsv[other_hsv[:, 2] >= value_min]
-    prior = len(bright_marker) / (len(bright_marker) + len(bright_other))
 
     def sample(hsv: np.ndarray) -> np.ndarray:
         pick = rng.choice(len(hsv), size=min(max_samples, len(hsv)), replace=False)
@@ -322,6 +364,12 @@ def fit_colour_model(
         return disc_features(hsv[pick, 0] + jitter[:, 0], np.clip(hsv[pick, 1] + jitter[:, 1], 0, 255))
 
     marker_gmm, bic_components, bic = _fit_mixture(sample(bright_marker), n_components, max_components, seed)
+    limits = (area_margin_low * shapes[:, 0].min(), area_margin_high * shapes[:, 0].max(),
+              elongation_margin * shapes[:, 1].max(), fill_margin * shapes[:, 2].min())
+    other_hsv, unannotated = _without_unannotated_markers(images, masks, marker_gmm, marker_hsv, value_min, limits,
+                                                          kernel, marker_spread)
+    bright_other = other_hsv[other_hsv[:, 2] >= value_min]
+    prior = len(bright_marker) / (len(bright_marker) + len(bright_other))
     # The non-marker pixels (tissue, holder, shadows, instrument) are too many
     # and too varied for a few Gaussians: a smoothed histogram of all of them.
     nonmarker_histogram = np.zeros((N_HUE, N_SAT))
@@ -338,18 +386,19 @@ def fit_colour_model(
         prior=prior,
         lut=lut,
         value_min=value_min,
-        area_min=area_margin_low * shapes[:, 0].min(),
-        area_max=area_margin_high * shapes[:, 0].max(),
-        max_elongation=elongation_margin * shapes[:, 1].max(),
-        min_fill=fill_margin * shapes[:, 2].min(),
+        area_min=limits[0],
+        area_max=limits[1],
+        max_elongation=limits[2],
+        min_fill=limits[3],
         n_components=marker_gmm.n_components,
         bic_components=bic_components,
         bic=bic,
     )
     log.info(
-        "colour model: %d marker pixels in %d images, %d components%s, value_min %.0f, area %.0f..%.0f px",
+        "colour model: %d marker pixels in %d images, %d components%s, value_min %.0f, area %.0f..%.0f px; "
+        "%d unannotated marker-coloured blobs left out of the non-marker pixels",
         len(marker_hsv), len(images), model.n_components,
-        " (by BIC)" if len(bic) else " (forced)", value_min, model.area_min, model.area_max,
+        " (by BIC)" if len(bic) else " (forced)", value_min, model.area_min, model.area_max, unannotated,
     )
     return model
 
