@@ -30,7 +30,7 @@ session_defaults: {}
 # Stage parameters. Each rule receives only its own section.
 calibration:
   partial: true                   # use boards only partly in view (cut by the image edge, worn print)
-  refine: true                    # cornerSubPix on the corners; false keeps the detector's own (better on worn prints)
+  refine: false                   # true: cornerSubPix; false: the detector's corners polished to the image's saddle point (better on all three test sets)
   corner_factor: 3.0              # a corner further than this x RMS from the fit is dropped
   reject_factor: 4.0              # a view whose error exceeds this x the median view's is rejected (and reported)
   max_pp_offset: 0.15             # a principal point further from the image centre (fraction of size) is implausible

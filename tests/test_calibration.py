@@ -21,7 +21,8 @@ def _need(folder: Path) -> None:
 @pytest.fixture(scope="module")
 def lab_detections():
     _need(LAB)
-    # On this worn, JPEG-compressed print the detector's own corners beat cornerSubPix (held-out edge sd 0.051 vs 0.10 mm).
+    # On this worn, JPEG-compressed print the detector's corners polished by a saddle fit beat cornerSubPix
+    # (held-out edge sd 0.038 vs 0.097 mm).
     return calibration.detect_pairs(calibration.pairs_in_folder(LAB), (11, 11), refine=False)
 
 
@@ -52,8 +53,10 @@ def test_lab_uses_every_pair_with_a_physical_model(lab_calibration):
     assert report["epipolar_px"] < report["rms_px"] * 2
 
 
-@pytest.mark.xfail(strict=True, reason="measured 1.245 px (1.238 with CALIB_CB_ACCURACY corners, 1.207 dropping "
-                   "corners above 2.5 x RMS; cornerSubPix at half-windows 2-4 gives 1.31-1.44): corner noise on the worn print")
+@pytest.mark.xfail(strict=True, reason="measured 1.212 px with saddle-fitted corners (1.229 detector's own, 1.302 "
+                   "cornerSubPix; 1.192 dropping corners above 2.5 x RMS instead of 3, held-out edges unchanged; a "
+                   "per-corner board shape fitted to the views gives 1.13 but held-out edge sd 0.040 vs 0.038 mm): "
+                   "corner noise on the worn print")
 def test_lab_stereo_rms(lab_calibration):
     _, report = lab_calibration
     assert report["rms_px"] <= 1.2
@@ -81,8 +84,6 @@ def test_lab_held_out_pairs_measure_the_square(lab_held_out_edge_errors):
     assert abs(lab_held_out_edge_errors.mean()) < 0.005
 
 
-@pytest.mark.xfail(strict=True, reason="measured sd 0.051 mm over 3918 held-out edges: ~1.25 px corner noise at "
-                   "0.043 mm/px on the worn print sets it; cornerSubPix makes it worse (0.07-0.15 mm)")
 def test_lab_held_out_edge_spread(lab_held_out_edge_errors):
     assert lab_held_out_edge_errors.std() < 0.045
 
@@ -149,8 +150,10 @@ def test_simulated_session_triangulates_board_corners(simulated_calibration):
     assert errors.mean() < 0.05
 
 
-@pytest.mark.xfail(strict=True, reason="near-telecentric views leave the principal points loose; a PP "
-                                       "difference d between the cameras turns R by about d / f rad (see report)")
+@pytest.mark.xfail(strict=True, reason="measured 0.28 deg: near-telecentric views leave the principal points "
+                                       "loose (freed, they land up to 110 px off the truth and R 1.5-2.3 deg off), "
+                                       "and held at the centre the true PPs' 14 px x difference turns R by 14 / 2960 "
+                                       "rad = 0.27 deg")
 def test_simulated_session_recovers_rotation(simulated_calibration):
     rig, _, truth_path = simulated_calibration
     truth = calibration.StereoRig.from_h5(truth_path)
@@ -180,6 +183,25 @@ def test_lab_partial_board_has_every_line(lab_detections):
         edges = np.array([np.linalg.norm(pixels[index[(x + dx, y + dy)]] - pixels[k]) for (x, y), k in index.items()
                           for dx, dy in ((1, 0), (0, 1)) if (x + dx, y + dy) in index])
         assert len(objects) >= 88 and edges.max() < 1.5 * np.median(edges)
+
+
+def _checker_corner_image(corner, angle_deg, size=80, supersample=8):
+    """A (size, size) uint8 image of a checkerboard corner at ``corner`` (x, y) px, area-sampled."""
+    step = (np.arange(size * supersample) + 0.5) / supersample - 0.5
+    x, y = np.meshgrid(step - corner[0], step - corner[1])
+    angle = np.radians(angle_deg)
+    u, v = np.cos(angle) * x + np.sin(angle) * y, -np.sin(angle) * x + np.cos(angle) * y
+    fine = np.where(u * v > 0, 200.0, 40.0)
+    return fine.reshape(size, supersample, size, supersample).mean(axis=(1, 3)).astype(np.uint8)
+
+
+def test_saddle_points_recover_a_sub_pixel_corner():
+    corner = np.array([40.3, 39.6])
+    image = _checker_corner_image(corner, 20)
+    start = np.array([corner + (1.2, -0.8), [3.0, 3.0]], np.float32)
+    found = calibration.saddle_points(image, start, 10)
+    assert np.linalg.norm(found[0] - corner) < 0.05
+    assert np.array_equal(found[1], start[1])  # its window leaves the image: left where it was
 
 
 def _write_pairs(folder: Path, images) -> None:

@@ -58,7 +58,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from tremor import calibration
 
-    params = {"inner_corners": list(args.board), "square_mm": args.square_mm, "refine": not args.detector_corners}
+    params = {"inner_corners": list(args.board), "square_mm": args.square_mm, "refine": args.subpix}
     rig, report = calibration.calibrate_folder(args.calibration_dir, args.board, args.square_mm, refine=params["refine"])
     calibration.write_calibration(args.output, rig, report, session=Path(args.calibration_dir).name, params=params)
     payload = {"rms_px": report["rms_px"], "pairs_used": report["pairs_used"], "skipped": report["skipped"]}
@@ -152,8 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--board", type=_board, required=True, help="inner corners COLSxROWS, e.g. 9x6")
     p.add_argument("--square-mm", dest="square_mm", type=float, required=True)
     p.add_argument("-o", "--output", type=Path, default=Path("calibration.h5"))
-    p.add_argument("--detector-corners", action="store_true",
-                   help="keep the board detector's own corners (no cornerSubPix): better on worn, compressed prints")
+    p.add_argument("--subpix", action="store_true",
+                   help="refine corners with cornerSubPix instead of a saddle-point fit to the detector's corners "
+                        "(which measured better on worn, compressed prints, the OpenCV sample and simulated views)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=cmd_calibrate)
 
