@@ -168,6 +168,34 @@ def test_an_unmodelled_marker_does_not_rename_the_tracked_ones():
     assert (track["n_markers_used"] >= 2).all()
 
 
+def test_a_nearly_symmetric_start_does_not_swap_the_markers():
+    # Four dots round a thin shaft, two or three seen at a time: the first three nearly evenly spaced (1.98 and 1.95
+    # mm), and the model (as learnt, a few hundredths of a mm off) fits them slightly better turned end for end.
+    # Acquired from the start frame alone, the labelling came out swapped (true 0 as row 2, 2 as row 0) for the whole
+    # session, the fourth dot was never matched and the last 30 frames, which show only dots 2 and 3, were lost
+    # (tracked 0.667).
+    angle = np.radians([90.0, 200.0, 320.0, 60.0])
+    body = np.stack([np.array([0.0, 1.8, 3.55, 5.4]), 0.5 * np.cos(angle), 0.5 * np.sin(angle)], 1)
+    model = body.copy()
+    model[1, 0] -= 0.04
+    model -= model.mean(0)
+    n = 90
+    t = np.arange(n) / FPS
+    rng = np.random.default_rng(0)
+    xyz, frame, truth_index = [], [], []
+    for i in range(n):
+        seen = [0, 1, 2] if i < 20 else [1, 2] if i < 40 else [1, 2, 3] if i < 60 else [2, 3]
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_rotvec([0.3, 0.2 + 0.3 * t[i], 0.1]).as_matrix()
+        pose[:3, 3] = WORKING_POINT + [0.5 * t[i], 0.2 * np.sin(t[i]), 0.0] + 0.05 * np.sin(2 * np.pi * 8 * t[i])
+        xyz.append(apply(pose, body[seen]) + rng.normal(0, 0.01, (len(seen), 3)))
+        frame += [i] * len(seen)
+        truth_index += seen
+    track = tool.track_tool(model, np.concatenate(xyz), np.array(frame), n)
+    assert np.array_equal(track["marker_index"], np.array(truth_index))
+    assert (track["n_markers_used"] >= 2).all()
+
+
 def test_gaps_short_filled_long_nan(moving):
     traj = moving["traj"]
     assert traj["filled"][120:122].all() and np.isfinite(traj["xyz"][120:122]).all()

@@ -7,10 +7,15 @@ Its marker set is then fitted every frame to whichever markers are visible,
 each marker keeping its identity (its row in the model). The association is
 gated by the position predicted from the previous pose (carried through the
 microscope motion), so a second instrument or stray blobs do not pull the
-fit. With two matched markers the position comes from the pair and the
-orientation from the previous frame, turned by the smallest rotation that
-aligns the pair: the roll about the pair's axis, which two points cannot
-give, is kept from the previous frame.
+fit. The prediction turns on at the rate of the recent frames of three or
+more markers: during a run of pairs the instrument may roll tens of degrees
+about the pair's axis, which two points cannot give. With two matched
+markers the position comes from the pair and the orientation from the
+prediction, turned by the smallest rotation that aligns the pair. A start
+frame's markers may fit the model in several labellings (a nearly symmetric
+triple, dots nearly evenly spaced on a thin shaft): each is followed through
+the session and the one matching the most points is kept, so that one
+frame's noise does not name the markers wrongly for the whole session.
 
 Given the rig and each point's pixels, every pose is then refined on the
 matched markers' pixels in both cameras, and the model's markers are fitted
@@ -23,10 +28,12 @@ the scatter of its own residuals over the session (a dot seen obliquely has
 a blob centre several times less precise than one facing the camera), and
 each observation by its marker's jitter over the frames around it (while it
 is turned away). The pixels alone give every direction of a pose but the
-roll about a pair's axis; the roll about the shaft, poorly given by dots
-nearly on its line, also draws on the frames around, each by what it knows
-of it, while position and tilt stay each frame's own: the whole set's
-centroid lies off the shaft's line and swings with the roll.
+roll about a pair's axis; the rotation, poorly given by dots nearly on one
+line (a pair's tilt by two depths only), also draws on the frames around,
+each by what it knows of it, through a turn changing linearly in time (the
+instrument turns smoothly; its tremor is in the position), while the
+position stays each frame's own: the whole set's centroid lies off the
+shaft's line and swings with the rotation.
 Markers never seen with the seed frame's are added where unmatched points of
 frames posed from three markers (else two) gather in the model's
 coordinates (when ``marker_count`` is known).
@@ -36,6 +43,7 @@ nearest-neighbour linking of the triangulated points, longest track kept.
 """
 from __future__ import annotations
 
+import collections
 import itertools
 import os
 import warnings
@@ -223,30 +231,58 @@ def _local_scale(residual, marker, frame_of, pixel_sigma_px, *, window=10, prior
     return scale
 
 
-def _neighbour_rotation(rotation, frames, information, window_frames):
-    """Each frame's neighbours' rotations averaged, and the information they carry about it.
+def _neighbour_trend(rotation, frames, information, window_frames, *, rate_prior):
+    """Each frame's rotation as its neighbours' local trend gives it, and the information they carry about it.
 
-    A neighbour counts with its own ``information`` discounted by a Gaussian
-    in its distance in time (``window_frames`` sigma, up to three sigma): the
-    instrument turns meanwhile. The frame itself is left out.
+    Each neighbour's rotation, taken as a small turn from the frame's own, is
+    fitted by a turn that changes linearly in time (steady turning cancels),
+    weighed by the neighbour's own (3, 3) rotation ``information`` and a
+    Gaussian in its distance in time (``window_frames`` sigma, up to three
+    sigma). The frame itself is left out.
+
+    Parameters
+    ----------
+    rotation : Rotation
+        (n,) each frame's estimate.
+    frames : (n,) int ndarray
+        Frame indices, increasing.
+    information : (n, 3, 3) ndarray
+        Information of each estimate (any consistent units).
+    window_frames : float
+    rate_prior : float
+        Information, in the units of ``information`` per frame squared, held
+        on the turning rate (it is undetermined where neighbours lie on one
+        side only).
 
     Returns
     -------
     reference : Rotation
-        (n,) the weighted mean (the frame's own rotation where no neighbour counts).
-    total : (n,) ndarray
-        Sum of the discounted information.
+        (n,) the trend at each frame (the frame's own rotation where no neighbour counts).
+    precision : (n, 3, 3) ndarray
+        Information of the trend about it, units of ``information``.
     """
     result = rotation.as_quat()
-    total = np.zeros(len(frames))
+    precision = np.zeros((len(frames), 3, 3))
+    reach = int(np.ceil(3 * window_frames))
     for f, at in enumerate(frames):
-        near = np.flatnonzero(np.abs(frames - at) <= 3 * window_frames)
+        lo, hi = np.searchsorted(frames, [at - reach, at + reach + 1])
+        near = np.arange(lo, hi)
         near = near[near != f]
-        w = information[near] * np.exp(-0.5 * ((frames[near] - at) / window_frames) ** 2)
-        if len(near) and w.sum() > 0:
-            result[f] = rotation[near].mean(weights=w).as_quat()
-            total[f] = w.sum()
-    return Rotation.from_quat(result), total
+        if len(near) == 0:
+            continue
+        lag = (frames[near] - at).astype(float)
+        w = np.exp(-0.5 * (lag / window_frames) ** 2)[:, None, None] * information[near]
+        turn = (rotation[near] * rotation[f].inv()).as_rotvec()
+        normal = np.zeros((6, 6))
+        normal[:3, :3] = w.sum(0)
+        normal[:3, 3:] = normal[3:, :3] = np.einsum("g,gij->ij", lag, w)
+        normal[3:, 3:] = np.einsum("g,gij->ij", lag ** 2, w) + rate_prior * np.eye(3)
+        rhs = np.concatenate([np.einsum("gij,gj->i", w, turn), np.einsum("g,gij,gj->i", lag, w, turn)])
+        regular = normal + 1e-12 * np.trace(normal) * np.eye(6)
+        offset = np.linalg.solve(regular, rhs)[:3]
+        precision[f] = normal[:3, :3] - normal[:3, 3:] @ np.linalg.solve(regular[3:, 3:], normal[3:, :3])
+        result[f] = (Rotation.from_rotvec(offset) * rotation[f]).as_quat()
+    return Rotation.from_quat(result), precision
 
 
 def _linearise(predict, x, observed, huber_px, whitening=None, step=1e-6):
@@ -307,7 +343,7 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
                  tool_px_right: np.ndarray, tool_frame: np.ndarray, marker_index: np.ndarray, *, iterations: int = 5,
                  pixel_sigma_px: float = 0.2, huber_px: float = 0.6, rotation_prior_deg: float = 2.0,
                  free_rotation_prior_deg: float = 30.0, local_weights: bool = True,
-                 roll_window_frames: float | None = 3.0, roll_change_deg: float = 1.0,
+                 roll_window_frames: float | None = 6.0, roll_change_deg: float = 0.5, roll_rate_deg: float = 3.0,
                  marker_weights: bool = True) -> np.ndarray:
     """Poses re-fitted to the matched markers' pixels in both cameras (Gauss-Newton, all frames at once).
 
@@ -317,9 +353,10 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
     scatter (a dot seen obliquely has a blob centre several times noisier
     than one facing the camera) and the poses re-fitted: the centroid's
     depth, the least certain direction, then comes mostly from the precise
-    markers. With ``roll_window_frames`` a last pass holds each frame's roll
-    about the shaft near its neighbours' (weighed by the information their
-    pixels give on it, discounted with time) with the frame's own tilt;
+    markers. With ``roll_window_frames`` a last pass holds each frame's
+    rotation near its neighbours' local trend (a turn linear in time, each
+    neighbour weighed by the information its pixels give on each direction of
+    its rotation, discounted with time; see :func:`_neighbour_trend`);
     translations stay free per frame, so the tremor band of the position is
     not filtered.
 
@@ -354,13 +391,14 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
         jitter over the ``window`` observations around it (see
         :func:`_local_scale`).
     roll_window_frames : float or None
-        Time scale (Gaussian sigma, frames) over which neighbouring frames of
-        three or more markers inform a frame's roll about the shaft (the
-        model's principal axis); None: each frame's roll is its own.
+        Time scale (Gaussian sigma, frames) over which neighbouring frames
+        inform a frame's rotation; None: each frame's rotation is its own.
     roll_change_deg : float
-        Roll by which the instrument's turning may leave a frame off its
-        neighbours' (symmetric, so a steady turn cancels) mean, added to their
-        own uncertainty.
+        Rotation by which the instrument's turning may leave a frame off its
+        neighbours' trend, added to the trend's own uncertainty.
+    roll_rate_deg : float
+        Scale of the trend's turning rate, degrees per frame (a loose prior: it
+        is undetermined where the neighbours lie on one side only).
     marker_weights : bool
         Weigh each marker by the covariance of its residuals (both cameras
         together) over the session, from a first pass.
@@ -417,36 +455,31 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
         whitening = _marker_whitening(scale * residual, marker, len(model), pixel_sigma_px)[marker] * scale[:, None, :]
         state, hessian = solve(whitening, prior, no_target)
     if roll_window_frames and len(model) >= 3:
-        # The roll about the shaft, poorly given by dots nearly on its line (by a pair not at all), also comes
-        # from the frames around, with what they know of it; position and tilt stay each frame's own.
+        # The instrument turns smoothly (its tremor is in the position): each frame's rotation, poorly given where few
+        # dots lie nearly on one line (by a pair not at all about its axis), also comes from the frames around, with
+        # what they know of it; the position stays each frame's own.
         rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
         translation0 = translation0 + state[:, 3:]
-        shaft = np.linalg.svd(model - model.mean(0), full_matrices=False)[2][0]
-        axis = rotation.apply(shaft)
-        roll_variance = np.einsum("fi,fij,fj->f", axis, np.linalg.inv(hessian + 1e-9 * np.eye(6))[:, :3, :3], axis)
-        information = np.where(pair, 0.0, 1.0 / np.maximum(roll_variance, 1e-12))
-        reference, total = _neighbour_rotation(rotation, frames, information, roll_window_frames)
-        # The neighbours' roll with the frame's own tilt: the smallest turn taking the reference's shaft onto the
-        # frame's.
-        before = reference.apply(shaft)
-        normal = np.cross(before, axis)
-        sine = np.linalg.norm(normal, axis=1, keepdims=True)
-        angle = np.arctan2(sine, np.sum(before * axis, axis=1, keepdims=True))
-        rotation0 = Rotation.from_rotvec(normal / np.maximum(sine, 1e-12) * angle) * reference
-        # Solver units are information times pixel_sigma_px ** 2. The neighbours' roll is as uncertain as their
-        # information says, and the instrument's turning may leave the frame roll_change_deg off it.
-        variance = pixel_sigma_px ** 2 / np.maximum(total, 1e-300) + np.radians(roll_change_deg) ** 2
-        strength = np.where(total > 0, pixel_sigma_px ** 2 / variance, 0.0)
-        roll_prior = np.zeros_like(prior)
-        roll_prior[:, :3, :3] = (pixel_sigma_px / np.radians(free_rotation_prior_deg)) ** 2 * np.eye(3)
-        roll_prior[:, :3, :3] += strength[:, None, None] * np.einsum("fi,fj->fij", axis, axis)
+        information = np.linalg.inv(np.linalg.inv(hessian + 1e-9 * np.eye(6))[:, :3, :3])
+        # Solver units are information times pixel_sigma_px ** 2.
+        rate_prior = (pixel_sigma_px / np.radians(roll_rate_deg)) ** 2
+        reference, precision = _neighbour_trend(rotation, frames, information, roll_window_frames,
+                                                rate_prior=rate_prior)
+        # The trend is as uncertain as its information says, and the instrument's turning may leave the frame
+        # roll_change_deg off it: (P^-1 + c I)^-1 = P (I + c P)^-1.
+        change = np.radians(roll_change_deg) ** 2 / pixel_sigma_px ** 2
+        strength = precision @ np.linalg.inv(np.eye(3) + change * precision)
+        rotation0 = reference
+        trend_prior = np.zeros_like(prior)
+        trend_prior[:, :3, :3] = (pixel_sigma_px / np.radians(free_rotation_prior_deg)) ** 2 * np.eye(3)
+        trend_prior[:, :3, :3] += 0.5 * (strength + strength.transpose(0, 2, 1))
         # A pair's roll about its own axis still leans on its first estimate (the warm start's) as before.
         own_axis = rotation.apply(pair_axis)
         own_prior = pair_strength * np.einsum("fi,fj->fij", own_axis, own_axis)
-        roll_prior[:, :3, :3] += own_prior
+        trend_prior[:, :3, :3] += own_prior
         target = np.zeros((len(frames), 6))
         target[:, :3] = np.einsum("fij,fj->fi", own_prior, (rotation * rotation0.inv()).as_rotvec())
-        state, _ = solve(whitening, roll_prior, target)
+        state, _ = solve(whitening, trend_prior, target)
     rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
     pose[frames, :3, :3] = rotation.as_matrix()
     pose[frames, :3, 3] = translation0 + state[:, 3:]
@@ -740,10 +773,17 @@ def _associate(predicted, points, gate_mm):
     return rows[keep], cols[keep]
 
 
-def _acquire(model, points, tol_mm, near=None):
-    """Pose from distance-consistent triples (no prediction needed); None when no triple fits."""
+def _labellings(model, points, tol_mm, *, limit=500):
+    """Every distinct labelling of the points by a distance-consistent triple, refitted on all it matches.
+
+    Returns
+    -------
+    list of (transform, rows, cols, residual_mm)
+        One per distinct set of (model row, point row) matches of three or
+        more markers, most matches first, then smallest RMS residual.
+    """
     if len(points) < 3 or len(model) < 3:
-        return None
+        return []
     model_triples = np.array(list(itertools.combinations(range(len(model)), 3)))
     point_triples = np.array(list(itertools.permutations(range(len(points)), 3)))
 
@@ -753,19 +793,36 @@ def _acquire(model, points, tol_mm, near=None):
 
     mismatch = np.abs(sides(model, model_triples)[:, None] - sides(points, point_triples)[None]).max(2)
     mi, pi = np.nonzero(mismatch <= tol_mm)
-    best, best_key = None, None
-    for m, p in zip(mi[:500], pi[:500]):
+    found = {}
+    for m, p in zip(mi[:limit], pi[:limit]):
         transform = fit_rigid(model[model_triples[m]], points[point_triples[p]])
         rows, cols = _associate(apply(transform, model), points, 2 * tol_mm)
         if len(rows) < 3:
             continue
+        key = tuple(sorted(zip(rows.tolist(), cols.tolist())))
+        if key in found:
+            continue
         transform = fit_rigid(model[rows], points[cols])
-        distance = 0.0 if near is None else float(np.linalg.norm(apply(transform, model.mean(0)) - near))
         residual = float(np.sqrt(np.mean(np.sum((apply(transform, model[rows]) - points[cols]) ** 2, axis=1))))
-        key = (-len(rows), distance, residual)
-        if best_key is None or key < best_key:
-            best, best_key = transform, key
-    return best
+        found[key] = (transform, rows, cols, residual)
+    return sorted(found.values(), key=lambda c: (-len(c[1]), c[3]))
+
+
+def _acquire(model, points, tol_mm, near=None):
+    """Pose from distance-consistent triples (no prediction needed); None when no triple fits.
+
+    The labelling matching most markers wins, then the one nearest ``near``
+    (a predicted centroid), then the best fitting.
+    """
+    candidates = _labellings(model, points, tol_mm)
+    if not candidates:
+        return None
+
+    def key(c):
+        distance = 0.0 if near is None else float(np.linalg.norm(apply(c[0], model.mean(0)) - near))
+        return (-len(c[1]), distance, c[3])
+
+    return min(candidates, key=key)[0]
 
 
 def track_tool(
@@ -785,6 +842,8 @@ def track_tool(
     pixel_sigma_px: float = 0.2,
     rotation_prior_deg: float = 2.0,
     marker_weights: bool = True,
+    max_labellings: int = 6,
+    ambiguous_mm: float = 0.1,
 ) -> dict[str, np.ndarray]:
     """Fit the rigid model every frame to whichever of its markers are visible.
 
@@ -821,6 +880,15 @@ def track_tool(
     pixel_sigma_px, rotation_prior_deg : float
     marker_weights : bool
         See :func:`refine_poses`.
+    max_labellings : int
+        Labellings of the start frame's markers (by distance-consistent
+        triples, best fitting first) each followed through the session; the
+        one matching the most points over the session is kept, so a start
+        frame that fits a nearly symmetric marker set as well turned end for
+        end does not name the markers wrongly for the whole session.
+    ambiguous_mm : float
+        Only labellings matching as many markers as the best and fitting
+        within this RMS distance of it are followed, mm.
 
     Returns
     -------
@@ -843,21 +911,19 @@ def track_tool(
     if len(model) >= 2:
         if start_frame is None:
             start_frame = _start_frame(model, tool_xyz, by_frame, tol_mm=inlier_mm)
-        order = list(range(start_frame, n_frames)) + list(range(start_frame - 1, -1, -1))
-        last = None
-        for i in order:
-            if i == start_frame - 1:
-                last = start_frame if used[start_frame] >= 2 else None
-            points_index = by_frame[i]
-            points = tool_xyz[points_index]
-            predicted_pose = None if last is None else np.linalg.inv(motion[i]) @ motion[last] @ pose[last]
-            transform, rows, cols = _fit_frame(model, points, predicted_pose, gate_mm=gate_mm, inlier_mm=inlier_mm)
-            if transform is None:
-                continue
-            pose[i] = transform
-            used[i] = len(rows)
-            marker_index[points_index[cols]] = rows
-            last = i
+        # A start frame's markers may fit the model in several labellings (a triple nearly symmetric, dots evenly
+        # spaced): each is followed through the session, and the one explaining the most points wins.
+        labellings = _labellings(model, tool_xyz[by_frame[start_frame]], inlier_mm)
+        starts = [c[0] for c in labellings[:max_labellings]
+                  if len(c[1]) == len(labellings[0][1]) and c[3] <= labellings[0][3] + ambiguous_mm]
+        best = None
+        for start_pose in starts or [None]:
+            followed = _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, gate_mm=gate_mm,
+                               inlier_mm=inlier_mm)
+            score = (followed[1].sum(), -followed[3])
+            if best is None or score > best[0]:
+                best = (score, followed)
+        pose, used, marker_index = best[1][:3]
     tracked = used >= 2
     if pixels is not None:
         pose = refine_poses(model, pose, rig, *pixels, tool_frame, marker_index, pixel_sigma_px=pixel_sigma_px,
@@ -878,6 +944,85 @@ def track_tool(
     centroid_raw[has_pose] = apply_per_frame(pose[has_pose], np.tile(centroid, (has_pose.sum(), 1)))
     return {"centroid_raw": centroid_raw, "pose": pose, "n_markers_used": used, "filled": filled,
             "marker_index": marker_index}
+
+
+def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, *, gate_mm, inlier_mm, turn_count=8):
+    """Frame-to-frame tracking from ``start_frame`` (``start_pose`` its prediction, None: acquired), then backwards.
+
+    Each prediction is the last tracked pose carried through the microscope
+    motion and turned on at the rate of the last ``turn_count`` frames of
+    three or more markers (see :func:`_turn_rate`).
+
+    Returns
+    -------
+    pose : (n_frames, 4, 4) ndarray
+    used : (n_frames,) int ndarray
+    marker_index : (k,) int ndarray
+    residual_mm : float
+        Sum over the tracked frames of the matched markers' RMS distance to the fitted model.
+    """
+    n_frames = len(by_frame)
+    pose = np.full((n_frames, 4, 4), np.nan)
+    used = np.zeros(n_frames, dtype=int)
+    marker_index = np.full(len(tool_xyz), -1)
+    residual = 0.0
+    last = None
+    turned = collections.deque(maxlen=turn_count)
+    turned_forward = []
+    for i in list(range(start_frame, n_frames)) + list(range(start_frame - 1, -1, -1)):
+        if i == start_frame - 1:
+            last = start_frame if used[start_frame] >= 2 else None
+            # Going backwards, the rate comes from the frames just after the start, nearest last.
+            near_start = sorted(turned_forward, key=lambda item: -item[0])[-turn_count:] if turned_forward else []
+            turned = collections.deque(near_start, maxlen=turn_count)
+        points_index = by_frame[i]
+        points = tool_xyz[points_index]
+        if i == start_frame:
+            predicted_pose = start_pose
+        elif last is None:
+            predicted_pose = None
+        else:
+            predicted_pose = np.linalg.inv(motion[i]) @ motion[last] @ pose[last]
+            # Turning on at the rate of the recent frames that give the whole rotation: a run of pairs gives none
+            # about its axis, and the instrument may roll tens of degrees meanwhile.
+            turn = _turn_rate(turned, i, last)
+            if turn is not None:
+                predicted_pose[:3, :3] = (motion[i][:3, :3].T @ Rotation.from_rotvec(turn * (i - last)).as_matrix()
+                                          @ motion[last][:3, :3] @ pose[last][:3, :3])
+        transform, rows, cols = _fit_frame(model, points, predicted_pose, gate_mm=gate_mm, inlier_mm=inlier_mm)
+        if transform is None:
+            continue
+        pose[i] = transform
+        used[i] = len(rows)
+        if len(rows) >= 3:
+            turned.append((i, motion[i][:3, :3] @ transform[:3, :3]))
+            if i >= start_frame and i - start_frame < turn_count:
+                turned_forward.append(turned[-1])
+        marker_index[points_index[cols]] = rows
+        residual += float(np.sqrt(np.mean(np.sum((apply(transform, model[rows]) - points[cols]) ** 2, axis=1))))
+        last = i
+    return pose, used, marker_index, residual
+
+
+def _turn_rate(turned, frame, last, *, reach=20, max_deg=5.0):
+    """Angular velocity (rotation vector per frame, frame 0's coordinates) of recent frames of three or more markers.
+
+    A straight line in time through the rotations ``turned`` ((frame,
+    (3, 3) rotation in frame 0's coordinates) pairs) within ``reach`` frames
+    of ``last``; None with fewer than three spanning three frames, or turning
+    faster than ``max_deg`` per frame (a fit gone wrong).
+    """
+    near = [(k, rotation) for k, rotation in turned if abs(k - last) <= reach]
+    if len(near) < 3:
+        return None
+    lag = np.array([k for k, _ in near], dtype=float)
+    if np.ptp(lag) < 2:
+        return None
+    rotations = Rotation.from_matrix(np.array([rotation for _, rotation in near]))
+    turn = (rotations * rotations[int(np.argmin(np.abs(lag - frame)))].inv()).as_rotvec()
+    lag -= lag.mean()
+    rate = (lag @ (turn - turn.mean(0))) / (lag @ lag)
+    return rate if np.degrees(np.linalg.norm(rate)) <= max_deg else None
 
 
 def _start_frame(model, tool_xyz, by_frame, *, tol_mm, candidates=30):
