@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tremor import io
-from tremor.spectrum import load_trajectory, tremor_spectrum, write_spectrum
+from tremor.spectrum import load_covariance, load_trajectory, noise_floor, tremor_spectrum, write_spectrum
 
 KIEL = Path(__file__).resolve().parents[2] / "shared" / "data" / "tremor_kiel_omc_imu"
 
@@ -72,6 +72,37 @@ def test_band_rms_of_a_sinusoid_in_and_out_of_the_band(fps):
     assert tremor_spectrum(inside, fps).band_rms_mm == pytest.approx(0.1 / math.sqrt(2), rel=0.02)
     _, outside = sinusoid(fps, freq_hz=1.0, amplitude_mm=2.0)
     assert tremor_spectrum(outside, fps).band_rms_mm < 0.01 * 2.0 / math.sqrt(2)
+
+
+def test_noise_floor_is_what_noise_of_that_covariance_reads():
+    """Per-frame covariance (depth noise growing, the axes turning, gaps) -> the band RMS noise alone shows."""
+    fps, n = 30.0, 300
+    rng = np.random.default_rng(4)
+    sigma = np.column_stack([np.full(n, 0.002), np.full(n, 0.003), np.linspace(0.01, 0.03, n)])
+    angle = np.linspace(0, np.pi / 3, n)
+    turn = np.zeros((n, 3, 3))
+    turn[:, 0, 0], turn[:, 0, 2], turn[:, 2, 0], turn[:, 2, 2], turn[:, 1, 1] = (
+        np.cos(angle), -np.sin(angle), np.sin(angle), np.cos(angle), 1.0)
+    covariance = np.einsum("nij,nj,nkj->nik", turn, sigma ** 2, turn)
+    gaps = np.zeros(n, bool)
+    for start, length in GAPS_30FPS:
+        gaps[start:start + length] = True
+    covariance[gaps] = np.nan
+    _, tremor = sinusoid(fps, amplitude_mm=0.01, axis=2)
+    tremor[gaps] = np.nan
+    readings = []
+    for _ in range(100):
+        noise = np.einsum("nij,nj->ni", turn, sigma * rng.standard_normal((n, 3)))
+        noise[gaps] = np.nan
+        readings.append((tremor_spectrum(noise, fps).band_rms_mm, tremor_spectrum(tremor + noise, fps).band_rms_mm))
+    noise_only, with_tremor = np.array(readings).T
+    floor = noise_floor(covariance, fps)
+    assert floor == pytest.approx(np.sqrt(np.mean(noise_only ** 2)), rel=0.1)
+    # What it is for: the tremor's own band RMS is the measured one less the floor, in power.
+    true = tremor_spectrum(tremor, fps).band_rms_mm
+    assert np.sqrt(np.mean(with_tremor ** 2) - floor ** 2) == pytest.approx(true, rel=0.1)
+    assert np.sqrt(np.mean(with_tremor ** 2)) > 1.5 * true
+    assert math.isnan(noise_floor(covariance[:15], fps))  # shorter than three periods of 4 Hz
 
 
 def test_band_limits_the_peak_search():
@@ -153,6 +184,13 @@ def test_load_trajectory_csv_tsv_and_h5(tmp_path):
     io.write_h5(h5_path, {"xyz": np.arange(12.0).reshape(4, 3)}, session="s", params={}, attrs={"fps": 30.0})
     xyz, fps = load_trajectory(h5_path)
     assert fps == 30.0 and xyz[-1].tolist() == [9, 10, 11]
+    assert load_covariance(h5_path) is None and load_covariance(csv_path) is None
+    covariance = np.tile(np.eye(3), (4, 1, 1))
+    io.write_h5(h5_path, {"xyz": xyz, "xyz_covariance": covariance}, session="s", params={}, attrs={"fps": 30.0})
+    assert np.array_equal(load_covariance(h5_path), covariance)
+    io.write_h5(h5_path, {"xyz": xyz, "xyz_covariance": covariance[:, 0]}, session="s", params={}, attrs={"fps": 30.0})
+    with pytest.raises(io.InputError, match=r"trajectory.h5: dataset 'xyz_covariance' has shape \(4, 3\), expected"):
+        load_covariance(h5_path)
 
 
 def test_load_trajectory_names_what_is_wrong(tmp_path):

@@ -101,7 +101,8 @@ def cmd_spectrum(args: argparse.Namespace) -> int:
     fps = args.fps or file_fps
     if not fps:
         raise io.InputError(f"{args.trajectory}: no frame rate stored in the file; give --fps HZ")
-    result = spectrum.tremor_spectrum(xyz, fps, band_hz=tuple(args.band or spectrum.DEFAULT_BAND_HZ))
+    band_hz = tuple(args.band or spectrum.DEFAULT_BAND_HZ)
+    result = spectrum.tremor_spectrum(xyz, fps, band_hz=band_hz)
     payload = {
         "peak_freq_hz": result.peak_freq_hz,
         "peak_amplitude_mm": result.peak_amplitude_mm,
@@ -115,6 +116,10 @@ def cmd_spectrum(args: argparse.Namespace) -> int:
         f"peak {result.peak_freq_hz:.2f} Hz, amplitude {result.peak_amplitude_mm:.4f} mm",
         f"band RMS {result.band_rms_mm:.4f} mm",
     ]
+    covariance = spectrum.load_covariance(args.trajectory)
+    if covariance is not None and not result.insufficient:
+        payload["noise_floor_mm"] = spectrum.noise_floor(covariance, fps, band_hz=band_hz)
+        lines.append(f"noise floor {payload['noise_floor_mm']:.4f} mm (the band RMS of the measurement's own noise)")
     if result.insufficient:
         lines.append(f"insufficient: {result.reason}")
     _print(args, payload, lines)

@@ -8,7 +8,7 @@ from typing import Any, Iterable, Mapping
 
 TABLE_FIELDS = (
     "session", "condition", "subject", "n_frames", "fps", "tracked_fraction", "calibration_rms_px",
-    "stabilisation_residual_mm", "peak_freq_hz", "peak_amplitude_mm", "band_rms_mm", "insufficient",
+    "stabilisation_residual_mm", "peak_freq_hz", "peak_amplitude_mm", "band_rms_mm", "noise_floor_mm", "insufficient",
 )
 # (measured field, true field, unit) for simulated sessions.
 TRUTH_PAIRS = (
@@ -81,6 +81,8 @@ def summary_page(rows: list[Mapping[str, Any]], comparisons: Mapping[str, Mappin
     return _page(
         "Tremor study",
         html_table(rows, TABLE_FIELDS, caption="Sessions (tremor_summary.tsv)")
+        + "<p>noise_floor_mm: the band RMS that the measurement's own noise gives (from the instrument fit's "
+          "per-frame uncertainty). A band RMS not well above it is noise, not tremor the video resolves.</p>"
         + html_table(comparison_rows(comparisons),
                      ("measure", "test", "n", "medians", "p", "smallest possible p", "effect size", "conclusion"),
                      caption="Comparison of conditions (comparison.json)"),

@@ -159,6 +159,20 @@ def _load_h5(path: Path) -> tuple[np.ndarray, float | None]:
     return xyz, None if fps is None else float(fps)
 
 
+def load_covariance(path: str | os.PathLike) -> np.ndarray | None:
+    """trajectory.h5's ``xyz_covariance`` (n, 3, 3) mm^2, or None where the file has none (CSV, older files)."""
+    path = Path(path)
+    if path.suffix.lower() not in (".h5", ".hdf5"):
+        return None
+    with h5py.File(path, "r") as h5:
+        if "xyz_covariance" not in h5:
+            return None
+        covariance = np.asarray(h5["xyz_covariance"][()], dtype=float)
+    if covariance.ndim != 3 or covariance.shape[1:] != (3, 3):
+        raise io.InputError(f"{path}: dataset 'xyz_covariance' has shape {covariance.shape}, expected (n, 3, 3)")
+    return covariance
+
+
 def _load_table(path: Path) -> np.ndarray:
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -495,8 +509,65 @@ def tremor_spectrum(
     )
 
 
+def noise_floor(
+    covariance: np.ndarray,
+    fps: float,
+    *,
+    draws: int = 64,
+    seed: int = 0,
+    **params: Any,
+) -> float:
+    """Band RMS that measurement noise alone gives, from each sample's covariance.
+
+    The trajectory's own uncertainty (e.g. the instrument fit's, per frame)
+    says how much of a measured band RMS is noise: a session whose band RMS
+    is near this floor has no tremor the measurement can resolve. White
+    Gaussian noise with each sample's covariance, gaps where it is NaN, goes
+    through :func:`tremor_spectrum` exactly as a trajectory would (gap
+    filling, segments, the band-pass), so nothing about the filters'
+    bandwidth is assumed.
+
+    Parameters
+    ----------
+    covariance : (n, 3, 3) ndarray
+        Per-sample covariance of the positions, mm^2; NaN in gaps.
+    fps : float
+        Sampling rate, Hz.
+    draws : int
+        Noise realisations averaged (in power).
+    seed : int
+        Random seed of the realisations.
+    **params
+        Passed to :func:`tremor_spectrum` (``band_hz`` ...).
+
+    Returns
+    -------
+    float
+        Expected band RMS of the noise, mm (root of the mean power over the
+        draws); NaN when the trajectory is insufficient for the band.
+    """
+    covariance = np.asarray(covariance, dtype=float)
+    if covariance.ndim != 3 or covariance.shape[1:] != (3, 3):
+        raise io.InputError(f"covariance has shape {covariance.shape}, expected (n, 3, 3)")
+    valid = np.isfinite(covariance).all(axis=(1, 2))
+    # A covariance is symmetric positive semi-definite: its eigen-decomposition is its square root.
+    values, vectors = np.linalg.eigh(np.where(valid[:, None, None], covariance, 0.0))
+    root = vectors * np.sqrt(np.clip(values, 0.0, None))[:, None, :]
+    rng = np.random.default_rng(seed)
+    power = []
+    for _ in range(draws):
+        noise = np.einsum("nij,nj->ni", root, rng.standard_normal((len(covariance), 3)))
+        noise[~valid] = np.nan
+        result = tremor_spectrum(noise, fps, **params)
+        if result.insufficient:
+            return math.nan
+        power.append(result.band_rms_mm ** 2)
+    return float(np.sqrt(np.mean(power)))
+
+
 def write_spectrum(
-    path: str | os.PathLike, result: SpectrumResult, *, session: str, params: Mapping[str, Any]
+    path: str | os.PathLike, result: SpectrumResult, *, session: str, params: Mapping[str, Any],
+    noise_floor_mm: float = math.nan,
 ) -> Path:
     """Write spectrum.h5 (the contract's datasets and attributes, and more).
 
@@ -504,7 +575,8 @@ def write_spectrum(
     ``psd_freq_hz``, ``psd_mm2_per_hz``, ``band_displacement_mm``,
     ``lowpass_xyz``. Attributes: ``band_hz``, ``peak_freq_hz``,
     ``peak_amplitude_mm``, ``band_rms_mm``, ``fps``, ``n_samples``,
-    ``n_segments``, ``insufficient``, ``reason``.
+    ``n_segments``, ``insufficient``, ``reason``, ``noise_floor_mm``
+    (:func:`noise_floor`; NaN where the trajectory carries no covariance).
     """
     datasets = {
         "freq_hz": result.freq_hz,
@@ -525,5 +597,6 @@ def write_spectrum(
         "n_segments": int(result.n_segments),
         "insufficient": bool(result.insufficient),
         "reason": result.reason,
+        "noise_floor_mm": float(noise_floor_mm),
     }
     return io.write_h5(path, datasets, session=session, params=params, attrs=attrs)

@@ -153,7 +153,9 @@ def session_summary(
     trajectory : dict
         trajectory.h5 datasets (``xyz``).
     spectrum_attrs : dict
-        Attributes of spectrum.h5 (peak, band RMS, ``insufficient``, ``reason``).
+        Attributes of spectrum.h5 (peak, band RMS, ``insufficient``,
+        ``reason``, ``noise_floor_mm``: the band RMS measurement noise alone
+        gives).
     truth_spectrum : SpectrumResult, optional
         The same analysis of the simulator's true instrument centroid
         (simulated sessions only).
@@ -176,6 +178,7 @@ def session_summary(
         "band_rms_mm": float(spectrum_attrs["band_rms_mm"]),
         "insufficient": bool(spectrum_attrs["insufficient"]),
         "insufficient_reason": str(spectrum_attrs.get("reason") or ""),
+        "noise_floor_mm": float(spectrum_attrs.get("noise_floor_mm", float("nan"))),
     }
     if truth_spectrum is not None:
         summary.update(
