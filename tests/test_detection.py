@@ -250,3 +250,46 @@ def test_striped_marker_grows_into_one_blob(models):
     assert abs(blobs["area"][0] - disc.sum()) <= 0.1 * disc.sum()
     stripes_only = detection.detect_blobs(models["background"], prob, threshold=0.5, grow_threshold=0.5)
     assert len(stripes_only["x"]) == 0 or np.hypot(stripes_only["x"][0] - centre[0], stripes_only["y"][0] - centre[1]) > 0.5
+
+
+def mjpg_chroma(bgr):
+    """What an MJPG decoder gives back: luma per pixel, one chroma sample per 2x2 pixels (4:2:0, replicated)."""
+    ycc = cv2.cvtColor(bgr, cv2.COLOR_BGR2YCrCb).astype(np.float32)
+    height, width = ycc.shape[:2]
+    blocks = ycc[..., 1:].reshape(height // 2, 2, width // 2, 2, 2).mean(axis=(1, 3))
+    ycc[..., 1:] = blocks.repeat(2, axis=0).repeat(2, axis=1)
+    return cv2.cvtColor(np.clip(ycc + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_YCrCb2BGR)
+
+
+def ellipses(centres, axes, grey=140, supersample=8, size=(320, 240)):
+    """Green ellipses (semi-axes ``axes`` in x, y, px) drawn by area coverage on a flat grey, blurred like a lens,
+    through MJPG's chroma subsampling."""
+    width, height = size
+    yy, xx = np.mgrid[:height * supersample, :width * supersample]
+    cover = np.zeros((height, width), np.float32)
+    for x, y in centres:
+        u, v = ((xx + 0.5) / supersample - 0.5 - x) / axes[0], ((yy + 0.5) / supersample - 0.5 - y) / axes[1]
+        fine = u**2 + v**2 <= 1
+        cover += fine.reshape(height, supersample, width, supersample).mean(axis=(1, 3))
+    mixed = grey * (1 - cover[..., None]) + np.array(GREEN, np.float32) * cover[..., None]
+    return mjpg_chroma(np.clip(cv2.GaussianBlur(mixed, (0, 0), 0.8) + 0.5, 0, 255).astype(np.uint8))
+
+
+def test_coverage_is_re_spread_inside_chromas_2x2_blocks():
+    """Chroma puts each 2x2 block's coverage at the block's centre; thin blobs need it where the edge is."""
+    mask = np.hypot(*(np.mgrid[:240, :320][::-1] - np.array([160.0, 120.0])[:, None, None])) <= 7
+    model = colour.fit_colour_model([ellipses([(160, 120)], (7, 7))], [mask])
+    rng = np.random.default_rng(2)
+    centres = np.array([(x + rng.uniform(0, 2), y + rng.uniform(0, 2)) for x in (40, 100, 160, 220, 280)
+                        for y in (40, 100, 160, 200)])
+    errors = {"block means": [], "re-spread": []}
+    for axes in ((2.0, 5.0), (5.0, 2.0)):
+        image = ellipses(centres, axes)
+        for name, min_px in (("block means", None), ("re-spread", 16.0)):
+            blobs = detection.detect_blobs(model, image, block_detail_min_px=min_px)
+            found = np.column_stack([blobs["x"], blobs["y"]])
+            assert len(found) == len(centres), (name, axes)
+            errors[name].append(np.linalg.norm(found[None] - centres[:, None], axis=2).min(axis=1))
+    old, new = np.concatenate(errors["block means"]), np.concatenate(errors["re-spread"])
+    assert old.max() > 0.06 and new.max() < 0.05, (old.max(), new.max())
+    assert new.mean() < old.mean(), (old.mean(), new.mean())

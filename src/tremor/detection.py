@@ -16,6 +16,18 @@ a posterior-weighted centroid leans away from the tissue. On simulated
 sessions (seeds 1-3) this took the median centre error from 0.20-0.25 to
 0.10-0.14 px for tool dots and from 0.10-0.14 to 0.04 px for background
 markers, at about a third more detection time.
+
+JPEG keeps one chroma sample per 2x2 pixels, so the unmixed coverage is the
+mean of each block, its mass at the block's centre; re-spreading it inside
+each block along the interpolated, clipped coverage around
+(:func:`_block_detail`) took the median tool centre error on simulated
+seeds 1-6 (both conditions, 60 frames) from 0.09-0.14 to 0.08-0.12 px,
+background markers unchanged, and the motionless instrument's depth noise
+(seeds 1, 4, 5) down by 1-4 %, for ~5 % more detection time. Luma (full
+resolution in JPEG) did not help: on the simulated shaft (dark flanks, a
+bright stripe) the luma under a dot's edge is only guessed from around it,
+and unmixing it moved tool centres by -0.013..+0.010 px at best, 0.1-0.2 px
+worse when trusted.
 """
 from __future__ import annotations
 
@@ -140,7 +152,63 @@ def _local_background(planes: list[np.ndarray], known: np.ndarray, steps: int) -
     return [np.where(spread, sums[..., 1 + k] / weight, mean) for k, mean in enumerate(means)]
 
 
-def _coverage(colour: np.ndarray, core: np.ndarray, background: np.ndarray, steps: int) -> np.ndarray:
+def _block_means(planes: np.ndarray) -> np.ndarray:
+    """Mean over each aligned 2x2 block of (n, P, P) float32 windows (P even), repeated back to full size."""
+    n, size = planes.shape[:2]
+    means = cv2.resize(planes.reshape(n * size, size), (size // 2, n * size // 2), interpolation=cv2.INTER_AREA)
+    return cv2.resize(means, (size, n * size), interpolation=cv2.INTER_NEAREST).reshape(planes.shape)
+
+
+def _upsampled(blocks: np.ndarray) -> np.ndarray:
+    """Bilinear 2x upsampling of (n, B, B) float32 values of 2x2 blocks to (n, 2B, 2B) pixels.
+
+    The windows are stacked with a zero block row between them (their edges
+    are background), so that one resize does them all.
+    """
+    n, count = blocks.shape[:2]
+    up = cv2.resize(_stacked(blocks, 1), (2 * count, 2 * n * (count + 1)), interpolation=cv2.INTER_LINEAR)
+    return up.reshape(n, 2 * (count + 1), 2 * count)[:, :2 * count]
+
+
+def _block_detail(coverage: np.ndarray) -> np.ndarray:
+    """Coverage of (n, P, P) windows (P even, corners on even pixels) re-spread inside JPEG's 2x2 chroma blocks.
+
+    Chroma gives each block's mean coverage only, its mass at the block's
+    centre. Inside each block the coverage is given the shape of the
+    bilinear interpolation of the blocks around, clipped to 0..1 of the
+    blob's full coverage (a blurred marker edge neither overshoots its
+    colour nor goes below its background): the clipping bends the ramp
+    where a block is crossed by the edge, so the block's mass shifts towards
+    the blob's side of it, while each block's mean stays what chroma
+    measured.
+
+    Parameters
+    ----------
+    coverage : (n, P, P) float32
+        Unmixed coverage, constant (up to the background's own detail)
+        inside each block.
+
+    Returns
+    -------
+    (n, P, P) float32
+        The same block means, re-spread inside the blocks.
+    """
+    n, size = coverage.shape[:2]
+    means = _block_means(coverage)
+    blocks = means[:, ::2, ::2]
+    # The blob's full coverage: the mean of its blocks above half the highest
+    # (near 1, but the marker colour is the core's mean, edge pixels included).
+    top = blocks.reshape(n, -1).max(axis=1)[:, None, None]
+    full = blocks > 0.5 * top
+    level = ((blocks * full).reshape(n, -1).sum(axis=1)
+             / np.maximum(full.reshape(n, -1).sum(axis=1, dtype=np.float32), 1))[:, None, None]
+    level = np.maximum(level, np.float32(1e-6))
+    shape = np.clip(_upsampled(blocks / level), 0, 1)
+    return means + level * (shape - _block_means(shape))
+
+
+def _coverage(colour: np.ndarray, core: np.ndarray, background: np.ndarray, steps: int, *,
+              detail: np.ndarray | None = None) -> np.ndarray:
     """Fraction of each pixel that the marker covers, by unmixing its colour.
 
     A pixel on a marker's edge is a linear mix of the marker's colour and
@@ -150,18 +218,24 @@ def _coverage(colour: np.ndarray, core: np.ndarray, background: np.ndarray, step
     chroma (colour minus its grey level): a grey or dark surround (the
     instrument, shadows) has none, so shading does not count as marker.
     Unlike the posterior, this weight is linear in coverage, so its centroid
-    is the centroid of the visible marker.
+    is the centroid of the visible marker. JPEG (4:2:0) keeps one chroma
+    sample per 2x2 pixels, so chroma gives each block's mean coverage only;
+    the windows marked in ``detail`` have it re-spread inside each block
+    (:func:`_block_detail`).
 
     Parameters
     ----------
     colour : (n, P, P, 3) uint8
-        BGR windows.
+        BGR windows; with ``detail``, P even and the windows' corners on even
+        pixel coordinates (JPEG's chroma blocks).
     core : (n, P, P) bool
         Pixels taken as pure marker (their mean is the marker's colour).
     background : (n, P, P) bool
         Pixels known not to be marker.
     steps : int
         Rings over which the background colour spreads into the blob.
+    detail : (n,) bool, optional
+        Windows whose coverage is re-spread inside the chroma blocks.
 
     Returns
     -------
@@ -177,7 +251,10 @@ def _coverage(colour: np.ndarray, core: np.ndarray, background: np.ndarray, step
     backs = _local_background(planes, background, steps)
     along = sum((plane - back) * (marker - back) for plane, back, marker in zip(planes, backs, markers))
     length = sum((marker - back) ** 2 for back, marker in zip(backs, markers))
-    return np.where(background, np.float32(0), np.maximum(along / np.maximum(length, np.float32(1e-6)), 0))
+    coverage = np.where(background, np.float32(0), along / np.maximum(length, np.float32(1e-6)))
+    if detail is not None and detail.any():
+        coverage[detail] = _block_detail(coverage[detail])
+    return np.where(background, np.float32(0), np.maximum(coverage, 0))
 
 
 def _windows(image: np.ndarray, x0: np.ndarray, y0: np.ndarray, size: int) -> np.ndarray:
@@ -201,6 +278,7 @@ def detect_blobs(
     window_pad_px: int = 4,
     centre_ring_px: int = 2,
     min_area_px: float = 4.0,
+    block_detail_min_px: float | None = 16.0,
     coarse: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """The marker blobs of one image.
@@ -213,8 +291,9 @@ def detect_blobs(
     come from that region. The centre is the centroid of the region and a
     ring of ``centre_ring_px`` around it (the partly covered, chroma-blurred
     edge pixels, which carry the sub-pixel information), each pixel weighted
-    by the fraction of it the marker covers, unmixed from its colour
-    (:func:`_coverage`); on a probability image, by the posterior.
+    by the fraction of it the marker covers, unmixed from its chroma and
+    re-spread inside JPEG's 2x2 chroma blocks (:func:`_coverage`); on a
+    probability image, by the posterior.
 
     Parameters
     ----------
@@ -244,6 +323,13 @@ def detect_blobs(
         keeps one chroma sample per 2x2 pixels, so a smaller blob's colour is
         not resolved (a model fit to annotations holding a tiny sliver has
         ``area_min`` of 2 px, and lets speckles through).
+    block_detail_min_px : float, optional
+        Blobs of at least this many pixels have their coverage re-spread
+        inside JPEG's 2x2 chroma blocks (:func:`_block_detail`); smaller ones,
+        and all with None, keep each block's mean: re-spreading every blob
+        (down to ``min_area_px``) moved two slivers of 4 and 6 px on seed 6
+        past 3 px from their dots' centres (false detections); none at 8 or
+        16 px, and the larger blobs' centres the same.
     coarse : (h/d, w/d) float32, optional
         The coarse probability image, where the caller has it already.
 
@@ -330,7 +416,12 @@ def detect_blobs(
         # Background: beyond the ring and not another blob, or too dark to be a
         # marker (the instrument's shaded side next to its dots).
         background = valid & ((~ring & (grow <= grow_threshold)) | (ring & (hsv[..., 2] < model.value_min)))
-        weights = np.where(ring, _coverage(pixels, inside & seeds, background, centre_ring_px), 0)
+        # Detail inside JPEG's 2x2 chroma blocks needs the windows on them (an
+        # even downsample keeps them there); a blob of a few pixels is too
+        # small for the interpolation between its blocks to mean anything.
+        aligned = size % 2 == 0 and not (x0 % 2).any() and not (y0 % 2).any()
+        detail = area >= block_detail_min_px if aligned and block_detail_min_px is not None else None
+        weights = np.where(ring, _coverage(pixels, inside & seeds, background, centre_ring_px, detail=detail), 0)
     weight, x, y, *_ = _patch_moments(weights, x0, y0)
     score = (probability * inside).sum(axis=(1, 2)) / np.maximum(area, 1)
     good = (
