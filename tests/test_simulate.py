@@ -348,3 +348,12 @@ def test_second_instrument_and_lossless_codec(tmp_path):
     renderer = simulate.Renderer(simulate.scene_for("manual", 5, n_frames=30, n_calibration_views=3,
                                                     n_partial_views=1, second_instrument=True, codec="FFV1"))
     np.testing.assert_array_equal(frames[0], renderer.render(0, "left", rng=renderer.noise_rng())["image"])
+
+
+def test_jpeg_quality_reaches_the_video(tmp_path):
+    sizes = {}
+    for quality in (30, 95):
+        session_dir, _ = simulate.simulate_session(tmp_path / str(quality), "q", seed=1, n_frames=2,
+                                                   jpeg_quality=quality, n_calibration_views=1)
+        sizes[quality] = (session_dir / "left_video.avi").stat().st_size
+    assert sizes[95] > 1.5 * sizes[30]

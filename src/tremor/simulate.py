@@ -1216,7 +1216,9 @@ def _video_writer(path: Path, scene: Scene) -> cv2.VideoWriter:
     size = tuple(int(v) for v in scene.image_size)
     if scene.codec.upper() == "MJPG":
         writer = cv2.VideoWriter(str(path), cv2.CAP_OPENCV_MJPEG, cv2.VideoWriter_fourcc(*"MJPG"), float(scene.fps),
-                                 size, [cv2.VIDEOWRITER_PROP_QUALITY, int(scene.jpeg_quality)])
+                                 size)
+        # The constructor's parameter list does not reach OpenCV's own MJPEG encoder; the property does.
+        writer.set(cv2.VIDEOWRITER_PROP_QUALITY, int(scene.jpeg_quality))
     else:
         fourcc = cv2.VideoWriter_fourcc(*scene.codec.ljust(4)[:4])
         writer = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, fourcc, float(scene.fps), size)
