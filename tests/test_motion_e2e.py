@@ -39,12 +39,12 @@ TOOL_MODEL_FAILS = (
 # is the depth noise of the tool markers' triangulation (the true transforms give the same) and it is the detector's:
 # on the truth blob centres the same fit gives 0.003 mm.
 STATIC_FLOOR_FAILS = (
-    "tool markers' depth noise: measured stabilised band RMS [0.0017 0.0023 0.0147] mm per axis ([0.0017 0.0023 "
-    "0.0152] with the true transforms, [0.0183 0.0206 0.0246] without compensation; 120 frames, seed 1). Bound at "
+    "tool markers' depth noise: measured stabilised band RMS [0.0015 0.0020 0.0140] mm per axis ([0.0015 0.0019 "
+    "0.0141] with the true transforms, [0.0184 0.0207 0.0236] without compensation; 120 frames, seed 1). Bound at "
     "0.1 px centre noise: disparity 0.14 px -> ~0.074 mm depth per marker at 185 mm, /sqrt(4) markers seen, "
     "*sqrt(8/15) band -> ~0.027 mm. Detected centres scatter 0.04-0.06 px on the dots facing the cameras, 0.1-0.6 px "
     "on oblique ones; weighing each observation by its marker's local scatter brings z to 0.015 mm; 0.01 mm needs "
-    "~0.03 px centres")
+    "~0.03 px centres, and on noise-free renders MJPG alone leaves facing dots 0.034-0.041 px (0.021 uncompressed)")
 
 
 def _rendered(out, name, n_frames, **scene):

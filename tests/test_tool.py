@@ -332,3 +332,41 @@ def test_model_and_poses_fitted_together(moving):
         error = np.linalg.norm(apply(fit_rigid(model, body), model) - body, axis=1)
         print(f"\nmodel from {name} pixels, error per marker {np.round(error, 4)} mm")
         assert error.max() <= bound
+
+
+def test_centroid_covariance_matches_the_scatter(moving):
+    # A motionless instrument seen with 0.1 px pixel noise (the refinement's prior says 0.2) under a microscope
+    # turning 60 degrees about its vertical axis: frame 0's x then takes a growing share of the depth noise. The
+    # model's origin lies 5 mm off the markers' centroid, so the centroid's error also comes through the pose's
+    # rotation (lever arm). Measured predicted / empirical per axis [0.89 0.91 0.92] (300 frames); without R C R^T
+    # into frame 0's coordinates x came out [0.11], without the lever arm y [1.68].
+    rig, n = moving["rig"], 300
+    rng = np.random.default_rng(7)
+    body = instrument_markers(5, 10.0, 0.6, seed=3)
+    model = body + [5.0, 0.0, 0.0]
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(np.outer(np.radians(np.linspace(0, 60, n)), [0, 1, 0])).as_matrix()
+    pose_world = np.eye(4)
+    pose_world[:3, :3] = Rotation.from_rotvec([0.3, 0.5, 0.2]).as_matrix()
+    centroid_world = WORKING_POINT + np.array([0.0, -2.0, -3.0])
+    pose_world[:3, 3] = centroid_world - pose_world[:3, :3] @ model.mean(0)
+    # The camera turns about the tool: each frame sees it at the working point's distance.
+    T[:, :3, 3] = centroid_world - np.einsum("nij,j->ni", T[:, :3, :3], centroid_world)
+    poses = np.linalg.inv(T) @ pose_world
+    points = np.einsum("nij,mj->nmi", poses[:, :3, :3], model) + poses[:, None, :3, 3]
+    points = points.reshape(-1, 3)
+    px_left = rig.project(points, "left") + rng.normal(0, 0.1, (len(points), 2))
+    px_right = rig.project(points, "right") + rng.normal(0, 0.1, (len(points), 2))
+    frame = np.repeat(np.arange(n), len(model))
+    track = tool.track_tool(model, triangulate(rig, px_left, px_right), frame, n, T_to_first=T, rig=rig,
+                            tool_px_left=px_left, tool_px_right=px_right)
+    traj = tool.trajectory(track, T, FPS)
+    assert traj["xyz_covariance"].shape == (n, 3, 3) and np.isfinite(traj["xyz_covariance"]).all()
+    empirical = np.sqrt(np.mean((traj["xyz"] - centroid_world) ** 2, axis=0))
+    predicted = np.sqrt(np.mean(np.einsum("nii->ni", traj["xyz_covariance"]), axis=0))
+    print(f"\ncentroid noise per axis, predicted {np.round(predicted, 4)} mm, empirical {np.round(empirical, 4)} mm")
+    assert np.allclose(predicted / empirical, 1.0, atol=0.25)
+    # Each frame's error against its own covariance: a Mahalanobis distance of three degrees of freedom.
+    error = traj["xyz"] - centroid_world
+    mahalanobis = np.einsum("ni,nij,nj->n", error, np.linalg.inv(traj["xyz_covariance"]), error)
+    assert 0.75 <= mahalanobis.mean() / 3 <= 1.33

@@ -344,7 +344,8 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
                  pixel_sigma_px: float = 0.2, huber_px: float = 0.6, rotation_prior_deg: float = 2.0,
                  free_rotation_prior_deg: float = 30.0, local_weights: bool = True,
                  roll_window_frames: float | None = 6.0, roll_change_deg: float = 0.5, roll_rate_deg: float = 3.0,
-                 marker_weights: bool = True) -> np.ndarray:
+                 marker_weights: bool = True, return_covariance: bool = False
+                 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Poses re-fitted to the matched markers' pixels in both cameras (Gauss-Newton, all frames at once).
 
     Triangulated points are far less certain in depth than across the line
@@ -402,16 +403,24 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
     marker_weights : bool
         Weigh each marker by the covariance of its residuals (both cameras
         together) over the session, from a first pass.
+    return_covariance : bool
+        Return also each frame's pose covariance (see :func:`_pose_covariance`).
 
     Returns
     -------
-    (n_frames, 4, 4) ndarray
+    pose : (n_frames, 4, 4) ndarray
+    covariance : (n_frames, 6, 6) ndarray
+        With ``return_covariance``: of a left perturbation of each refined
+        pose, (rotation vector in the left camera's coordinates, rad;
+        translation, mm), so that ``R' = exp([d_rot]x) R``, ``t' = t +
+        d_t``; NaN for frames not refined.
     """
     pose = np.array(pose, dtype=float)
     use = (marker_index >= 0) & np.isfinite(pose[tool_frame]).all((1, 2))
     use &= np.isfinite(tool_px_left).all(1) & np.isfinite(tool_px_right).all(1)
+    covariance = np.full((len(pose), 6, 6), np.nan)
     if not use.any():
-        return pose
+        return (pose, covariance) if return_covariance else pose
     frames, frame = np.unique(tool_frame[use], return_inverse=True)
     marker = marker_index[use]
     body = model[marker]
@@ -479,11 +488,81 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
         trend_prior[:, :3, :3] += own_prior
         target = np.zeros((len(frames), 6))
         target[:, :3] = np.einsum("fij,fj->fi", own_prior, (rotation * rotation0.inv()).as_rotvec())
-        state, _ = solve(whitening, trend_prior, target)
+        prior = trend_prior
+        state, _ = solve(whitening, prior, target)
     rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
     pose[frames, :3, :3] = rotation.as_matrix()
     pose[frames, :3, 3] = translation0 + state[:, 3:]
-    return pose
+    if not return_covariance:
+        return pose
+    covariance[frames] = _pose_covariance(predict, state, rotation0, observed, frame, marker, huber_px, whitening,
+                                          prior, pixel_sigma_px, frames[frame])
+    return pose, covariance
+
+
+def _pose_covariance(predict, state, rotation0, observed, frame, marker, huber_px, whitening, prior, pixel_sigma_px,
+                     frame_index):
+    """(n, 6, 6) covariance of each frame's refined pose, left perturbation (rad, mm), from the final normal matrix.
+
+    A sandwich ``A^-1 (sum_k G_k^T S_j G_k + s^2 P) A^-1``, ``A`` the normal
+    matrix with its prior ``P`` (units of ``s = pixel_sigma_px``), ``G_k``
+    each observation's Huber-weighted whitened Jacobian and ``S_j`` its
+    marker's whitened noise (4, 4): ``s^2 A^-1`` alone holds only were each
+    marker's whitened noise exactly ``s^2 I``, and it is not (the whitening
+    comes from a first pass's residuals, its shrinkage and its local
+    jitter; measured 1-7 ``s^2`` per component, depth most). ``S_j`` is
+    half the second moment of the marker's whitened residuals' differences
+    between consecutive frames (``frame_index`` (k,)), or the second moment
+    of the residuals themselves for a marker with fewer than ten such
+    pairs, each residual first scaled by ``(I - h_kk)^-1/2``, ``h_kk`` its
+    (4, 4) leverage: a frame's residuals are smaller than its noise by the
+    share its six parameters absorb (half with three markers). Pooled in
+    whitened units, each observation's local weight included; pooled in
+    pixels instead, the depth noise of moving rendered sessions came out
+    1.1-1.5 times too large (a dot turning away is noisier while it is
+    turned). Each block is the frame's own: the rotation prior towards the
+    neighbours' trend enters as information, but the correlation it leaves
+    between neighbouring frames' errors is ignored.
+    """
+    n = len(state)
+    residual, jacobian, weight = _linearise(predict, state, observed, huber_px, whitening)
+    root = np.sqrt(weight)
+    g = root[..., None] * jacobian
+    hessian = np.zeros((n, 6, 6))
+    np.add.at(hessian, frame, np.einsum("kri,krj->kij", g, g))
+    normal_inverse = np.linalg.inv(hessian + prior + 1e-9 * np.eye(6))
+    leverage = np.einsum("kri,kij,ksj->krs", g, normal_inverse[frame], g)
+    value, vector = np.linalg.eigh(np.eye(4) - leverage)
+    # A residual whose leverage is nearly one says little of its noise: capped rather than blown up.
+    unlever = np.einsum("kab,kb,kcb->kac", vector, 1 / np.sqrt(np.clip(value, 0.05, None)), vector)
+    corrected = np.einsum("kab,kb->ka", unlever, root * residual)
+    n_markers = int(marker.max()) + 1
+    noise = np.zeros((n_markers, 4, 4))
+    np.add.at(noise, marker, np.einsum("ka,kb->kab", corrected, corrected))
+    noise /= np.maximum(np.bincount(marker, minlength=n_markers), 1)[:, None, None]
+    # Where a marker is seen in consecutive frames, from their differences instead: blind to the slowly varying
+    # residual a moving instrument's model error leaves, which is not frame-to-frame (tremor band) noise; on rendered
+    # moving sessions the raw moment over-predicted the depth noise 1.1-2.0 times.
+    order = np.lexsort((frame_index, marker))
+    m, f, c = marker[order], frame_index[order], corrected[order]
+    run = (m[1:] == m[:-1]) & (f[1:] - f[:-1] == 1)
+    change = (c[1:] - c[:-1])[run]
+    counts = np.bincount(m[1:][run], minlength=n_markers)
+    fast = np.zeros((n_markers, 4, 4))
+    np.add.at(fast, m[1:][run], np.einsum("ka,kb->kab", change, change) / 2)
+    enough = counts >= 10
+    noise[enough] = fast[enough] / counts[enough, None, None]
+    meat = np.zeros((n, 6, 6))
+    np.add.at(meat, frame, np.einsum("kri,krs,ksj->kij", g, noise[marker], g))
+    covariance = normal_inverse @ (meat + pixel_sigma_px ** 2 * prior) @ normal_inverse
+    # From the solver's rotation vector (applied before rotation0) to a left perturbation of the final rotation.
+    step = 1e-7
+    final = Rotation.from_rotvec(state[:, :3]) * rotation0
+    to_left = np.tile(np.eye(6), (n, 1, 1))
+    for column in range(3):
+        turned = Rotation.from_rotvec(state[:, :3] + step * np.eye(3)[column]) * rotation0
+        to_left[:, :3, column] = (turned * final.inv()).as_rotvec() / step
+    return to_left @ covariance @ to_left.transpose(0, 2, 1)
 
 
 def learn_tool_model(
@@ -897,6 +976,10 @@ def track_tool(
         each frame's left-camera coordinates (NaN where not tracked);
         ``pose`` (n_frames, 4, 4) model to left camera (NaN where not
         tracked); ``n_markers_used`` (n_frames,) matched markers;
+        ``centroid_covariance`` (n_frames, 3, 3) covariance of
+        ``centroid_raw`` from the pixel refinement (see
+        :func:`refine_poses`), mm^2, each frame's left-camera coordinates
+        (NaN where not refined on pixels: no ``rig``, not tracked, filled);
         ``filled`` (n_frames,) bool; ``marker_index`` (k,) model row matched
         by each input point, -1 for unmatched (the finite points, in order).
     """
@@ -925,9 +1008,11 @@ def track_tool(
                 best = (score, followed)
         pose, used, marker_index = best[1][:3]
     tracked = used >= 2
+    pose_covariance = np.full((n_frames, 6, 6), np.nan)
     if pixels is not None:
-        pose = refine_poses(model, pose, rig, *pixels, tool_frame, marker_index, pixel_sigma_px=pixel_sigma_px,
-                            rotation_prior_deg=rotation_prior_deg, marker_weights=marker_weights)
+        pose, pose_covariance = refine_poses(model, pose, rig, *pixels, tool_frame, marker_index,
+                                             pixel_sigma_px=pixel_sigma_px, rotation_prior_deg=rotation_prior_deg,
+                                             marker_weights=marker_weights, return_covariance=True)
     filled = np.zeros(n_frames, dtype=bool)
     if tracked.any() and max_gap > 0:
         world = np.where(tracked[:, None, None], motion @ np.where(tracked[:, None, None], pose, np.eye(4)), np.eye(4))
@@ -942,8 +1027,22 @@ def track_tool(
     has_pose = np.isfinite(pose).all((1, 2))
     centroid_raw = np.full((n_frames, 3), np.nan)
     centroid_raw[has_pose] = apply_per_frame(pose[has_pose], np.tile(centroid, (has_pose.sum(), 1)))
-    return {"centroid_raw": centroid_raw, "pose": pose, "n_markers_used": used, "filled": filled,
-            "marker_index": marker_index}
+    return {"centroid_raw": centroid_raw, "centroid_covariance": _centroid_covariance(pose, pose_covariance, centroid),
+            "pose": pose, "n_markers_used": used, "filled": filled, "marker_index": marker_index}
+
+
+def _centroid_covariance(pose, pose_covariance, centroid):
+    """(n, 3, 3) covariance of ``pose @ centroid``, mm^2, from the pose's (see :func:`refine_poses`).
+
+    A left perturbation moves the point R c + t by d_t - [R c]x d_rot.
+    """
+    arm = np.einsum("nij,j->ni", np.nan_to_num(pose[:, :3, :3]), centroid)
+    jacobian = np.zeros((len(pose), 3, 6))
+    jacobian[:, :, 3:] = np.eye(3)
+    jacobian[:, 0, 1], jacobian[:, 0, 2] = arm[:, 2], -arm[:, 1]
+    jacobian[:, 1, 0], jacobian[:, 1, 2] = -arm[:, 2], arm[:, 0]
+    jacobian[:, 2, 0], jacobian[:, 2, 1] = arm[:, 1], -arm[:, 0]
+    return jacobian @ pose_covariance @ jacobian.transpose(0, 2, 1)
 
 
 def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, *, gate_mm, inlier_mm, turn_count=8):
@@ -1105,7 +1204,8 @@ def longest_track(tool_xyz: np.ndarray, tool_frame: np.ndarray, n_frames: int, *
     dict
         As :func:`track_tool`: ``centroid_raw`` (n_frames, 3) the track's
         point (NaN outside it), ``n_markers_used`` (1 on the track),
-        ``filled`` (all False), ``pose`` (NaN).
+        ``filled`` (all False), ``pose`` (NaN), ``centroid_covariance``
+        (NaN: no pixels are given).
     """
     tool_xyz, tool_frame = _check_points(tool_xyz, tool_frame, n_frames)
     centroid_raw = np.full((n_frames, 3), np.nan)
@@ -1116,8 +1216,8 @@ def longest_track(tool_xyz: np.ndarray, tool_frame: np.ndarray, n_frames: int, *
         on = track == longest
         centroid_raw[tool_frame[on]] = tool_xyz[on]
         used[tool_frame[on]] = 1
-    return {"centroid_raw": centroid_raw, "pose": np.full((n_frames, 4, 4), np.nan), "n_markers_used": used,
-            "filled": np.zeros(n_frames, dtype=bool)}
+    return {"centroid_raw": centroid_raw, "centroid_covariance": np.full((n_frames, 3, 3), np.nan),
+            "pose": np.full((n_frames, 4, 4), np.nan), "n_markers_used": used, "filled": np.zeros(n_frames, dtype=bool)}
 
 
 def trajectory(
@@ -1153,7 +1253,11 @@ def trajectory(
     -------
     dict
         ``xyz`` (n_frames, 3) stabilised, frame 0's coordinates, mm;
-        ``xyz_raw`` (n_frames, 3) without compensation; ``tracked``
+        ``xyz_raw`` (n_frames, 3) without compensation; ``xyz_covariance``
+        (n_frames, 3, 3) the measurement covariance of ``xyz`` from the
+        track's ``centroid_covariance`` turned into frame 0's coordinates,
+        mm^2 (the microscope motion's own error not included; NaN where the
+        track has none: not tracked, filled, ``"longest_track"``); ``tracked``
         (n_frames,) bool, measured in that frame; ``filled`` (n_frames,) bool;
         ``n_markers_used``; ``insufficient`` bool; ``method``; ``fps``.
     """
@@ -1170,19 +1274,23 @@ def trajectory(
         raise ValueError(f"method must be 'rigid_model' or 'longest_track', not {method!r}")
     xyz_raw = np.asarray(track["centroid_raw"], dtype=float)
     xyz = apply_per_frame(T_to_first, xyz_raw)
+    covariance = track.get("centroid_covariance")
+    covariance = np.full((n_frames, 3, 3), np.nan) if covariance is None else np.asarray(covariance, dtype=float)
+    turn = T_to_first[:, :3, :3]
+    xyz_covariance = turn @ covariance @ turn.transpose(0, 2, 1)
     tracked = (np.asarray(track["n_markers_used"]) >= needed) & ~np.asarray(track["filled"], dtype=bool)
     insufficient = not tracked.any()
     if insufficient:
         warnings.warn(f"the instrument is never seen with {needed} matched marker(s): its trajectory is all NaN "
                       "(flagged 'insufficient')", stacklevel=2)
-    return {"xyz": xyz, "xyz_raw": xyz_raw, "tracked": tracked, "filled": np.asarray(track["filled"], dtype=bool),
+    return {"xyz": xyz, "xyz_raw": xyz_raw, "xyz_covariance": xyz_covariance, "tracked": tracked, "filled": np.asarray(track["filled"], dtype=bool),
             "n_markers_used": np.asarray(track["n_markers_used"]), "insufficient": insufficient,
             "method": method, "fps": float(fps)}
 
 
 def write_trajectory(path: str | os.PathLike, traj: Mapping[str, Any], *, session: str,
                      params: Mapping[str, Any], fps: float) -> os.PathLike:
-    """Write trajectory.h5: ``xyz``, ``xyz_raw``, the per-frame flags, attr ``fps``."""
+    """Write trajectory.h5: ``xyz``, ``xyz_raw``, ``xyz_covariance`` (when given), the per-frame flags, attr ``fps``."""
     datasets = {
         "xyz": np.asarray(traj["xyz"], dtype=float),
         "xyz_raw": np.asarray(traj["xyz_raw"], dtype=float),
@@ -1190,6 +1298,8 @@ def write_trajectory(path: str | os.PathLike, traj: Mapping[str, Any], *, sessio
         "filled": np.asarray(traj["filled"], dtype=bool),
         "n_markers_used": np.asarray(traj["n_markers_used"], dtype=int),
     }
+    if traj.get("xyz_covariance") is not None:
+        datasets["xyz_covariance"] = np.asarray(traj["xyz_covariance"], dtype=float)
     attrs = {"fps": float(fps), "method": str(traj.get("method", "rigid_model")),
              "insufficient": bool(traj.get("insufficient", False))}
     return io.write_h5(path, datasets, session=session, params=params, attrs=attrs)
