@@ -422,11 +422,21 @@ def test_demo_manual_band_rms_within_10_percent_of_the_truth(demo_run):
 
 
 @pytest.mark.slow
+def test_demo_sessions_report_their_noise_floor(demo_run):
+    """Each session's noise floor, from its trajectory's own covariance, in the table: above zero, finite."""
+    for row in _demo_table(demo_run):
+        floor, band = float(row["noise_floor_mm"]), float(row["band_rms_mm"])
+        print(f"\n{row['session']}: band RMS {band:.4f} mm, noise floor {floor:.4f} mm, true {row['true_band_rms_mm']}")
+        assert 0 < floor < 2 * band, row["session"]
+
+
+@pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "the tool markers' depth noise: measured +164 % and +280 % on this 90-frame demo (+154 % and +216 % on the "
-    "300-frame one: 0.025 against 0.0099 mm, 0.025 against 0.0079 mm), the error being ~0.02 mm in z and "
-    "0.002-0.006 mm across, against a robot's true band RMS of ~0.01 mm (test_motion_e2e: a motionless instrument "
-    "reads 0.015 mm z)"))
+    "the tool markers' depth noise: measured +134 % and +209 % on this 90-frame demo (+111 % and +204 % on the "
+    "300-frame one: 0.0208 against 0.0099 mm, 0.0238 against 0.0079 mm), the error being ~0.02 mm in z and "
+    "0.002-0.006 mm across, against a robot's true band RMS of ~0.01 mm; the sessions' own noise floors say so "
+    "(0.018 and 0.026 mm here, 0.018 and 0.022 mm at 300 frames; test_motion_e2e: a motionless instrument reads "
+    "0.014 mm z)"))
 def test_demo_robot_band_rms_within_20_percent_of_the_truth(demo_run):
     errors = _band_rms_errors(demo_run, "robot")
     print(f"\nrobot band RMS, measured against true: {errors}")
