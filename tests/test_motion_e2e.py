@@ -32,7 +32,7 @@ TOOL_MODEL_FAILS = (
     "tool: model of 4 of 5 markers (the fifth is never detected in either camera: at most 0.55 of it is visible, "
     "turned away, in frames 72-89 only; 0 blobs left, 1 right; and the true centroid of the other 4 is itself "
     "0.109 mm RMS from tool_centroid after alignment); measured RMSE 0.142 mm after alignment (0.500 "
-    "unaligned); matched points, none of them the second instrument's, up to 0.75 mm from their marker "
+    "unaligned); matched points, none of them the second instrument's, up to 0.54 mm from their marker "
     "(triangulation depth error)")
 
 # Issue 6: a motionless instrument under the moving microscope should show <= 0.01 mm in the tremor band. The floor
