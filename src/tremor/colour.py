@@ -195,14 +195,19 @@ def _cell_disc_area() -> np.ndarray:
     return np.broadcast_to(radius * (1 / 255.0) * (2 * np.pi / N_HUE), (N_HUE, N_SAT))
 
 
-def _posterior_lut(
-    marker: GaussianMixture, nonmarker_histogram: np.ndarray, uniform_weight: float, prior: float, spread: float
-) -> np.ndarray:
+def _marker_density(marker: GaussianMixture, spread: float) -> np.ndarray:
+    """The marker mixture's density per OpenCV (hue, saturation) cell, components widened by ``spread``, (180, 256)."""
     hue, saturation = np.meshgrid(np.arange(N_HUE), np.arange(N_SAT), indexing="ij")
-    cell_area = _cell_disc_area()
     covariances = marker.covariances_ + spread**2 * np.eye(2)
     features = disc_features(hue.ravel(), saturation.ravel())
-    p_marker = _mixture_density(marker.means_, covariances, marker.weights_, features).reshape(N_HUE, N_SAT) * cell_area
+    return _mixture_density(marker.means_, covariances, marker.weights_, features).reshape(N_HUE, N_SAT)
+
+
+def _posterior_lut(
+    marker_density: np.ndarray, nonmarker_histogram: np.ndarray, uniform_weight: float, prior: float
+) -> np.ndarray:
+    cell_area = _cell_disc_area()
+    p_marker = marker_density * cell_area
     p_marker /= p_marker.sum()
     # The disc has area pi: the uniform floor gives each cell its share of it.
     p_other = (1 - uniform_weight) * nonmarker_histogram / nonmarker_histogram.sum() + uniform_weight * cell_area / np.pi
@@ -230,7 +235,7 @@ def shape_measures(xs: np.ndarray, ys: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(high / low)), float(len(xs) / (4 * np.pi * np.sqrt(low * high)))
 
 
-def _without_unannotated_markers(images, masks, marker_gmm, marker_hsv, value_min, limits, kernel, spread,
+def _without_unannotated_markers(images, masks, density, marker_hsv, value_min, limits, kernel,
                                  typical_quantile=0.2, value_margin=0.8):
     """Non-marker HSV pixels of the annotated images, less the blobs that look like unannotated markers.
 
@@ -250,10 +255,6 @@ def _without_unannotated_markers(images, masks, marker_gmm, marker_hsv, value_mi
     unannotated : int
         Blobs left out.
     """
-    hue, saturation = np.meshgrid(np.arange(N_HUE), np.arange(N_SAT), indexing="ij")
-    covariances = marker_gmm.covariances_ + spread**2 * np.eye(2)
-    density = _mixture_density(marker_gmm.means_, covariances, marker_gmm.weights_,
-                               disc_features(hue.ravel(), saturation.ravel())).reshape(N_HUE, N_SAT)
     bright = marker_hsv[marker_hsv[:, 2] >= value_min]
     typical = density >= np.quantile(density[bright[:, 0], bright[:, 1]], typical_quantile)
     # The posterior ignores brightness, this test does not: a shaded instrument of the marker's hue is no marker.
@@ -366,8 +367,8 @@ def fit_colour_model(
     marker_gmm, bic_components, bic = _fit_mixture(sample(bright_marker), n_components, max_components, seed)
     limits = (area_margin_low * shapes[:, 0].min(), area_margin_high * shapes[:, 0].max(),
               elongation_margin * shapes[:, 1].max(), fill_margin * shapes[:, 2].min())
-    other_hsv, unannotated = _without_unannotated_markers(images, masks, marker_gmm, marker_hsv, value_min, limits,
-                                                          kernel, marker_spread)
+    density = _marker_density(marker_gmm, marker_spread)
+    other_hsv, unannotated = _without_unannotated_markers(images, masks, density, marker_hsv, value_min, limits, kernel)
     bright_other = other_hsv[other_hsv[:, 2] >= value_min]
     prior = len(bright_marker) / (len(bright_marker) + len(bright_other))
     # The non-marker pixels (tissue, holder, shadows, instrument) are too many
@@ -375,7 +376,7 @@ def fit_colour_model(
     nonmarker_histogram = np.zeros((N_HUE, N_SAT))
     np.add.at(nonmarker_histogram, (bright_other[:, 0], bright_other[:, 1]), 1)
     nonmarker_histogram = ndimage.gaussian_filter(nonmarker_histogram, nonmarker_smoothing, mode=("wrap", "nearest"))
-    lut = _posterior_lut(marker_gmm, nonmarker_histogram, uniform_weight, prior, marker_spread)
+    lut = _posterior_lut(density, nonmarker_histogram, uniform_weight, prior)
     model = ColourModel(
         histogram=histogram,
         gmm_means=marker_gmm.means_,
