@@ -46,13 +46,6 @@ def band_rms(xyz: np.ndarray, tracked: np.ndarray, fps: float, band_hz=(4.0, 12.
     return np.sqrt(np.mean(signal.sosfiltfilt(sos, filled, axis=0)[tracked] ** 2, axis=0))
 
 
-def working_area_error(truth: dict, T: np.ndarray) -> np.ndarray:
-    """Per frame, mm: T against the true transform, applied to the background markers' centre."""
-    centre = truth["background_markers"].mean(0)
-    in_frame = bundle.apply_per_frame(np.linalg.inv(truth["T_to_first"]), np.tile(centre, (len(T), 1)))
-    return np.linalg.norm(bundle.apply_per_frame(T, in_frame) - centre, axis=1)
-
-
 def run_session(job: tuple[int, str, str, int, str]) -> dict:
     """One rendered session through the chain, scored against its truth."""
     seed, condition, variant, n_frames, out = job
@@ -85,8 +78,9 @@ def run_session(job: tuple[int, str, str, int, str]) -> dict:
         return {**row, "error": f"{type(error).__name__}: {str(error)[:160]}"}
     seen = ((truth["tool_visible_left"] >= 0.5) & (truth["tool_visible_right"] >= 0.5)).sum(1) >= 2
     tracked = path["tracked"]
+    working_area, _ = bundle.transform_error(T, truth["T_to_first"], truth["background_markers"].mean(0))
     row.update(bg_unseen=int(np.isnan(points["background_template"]).any(1).sum()),
-               T_mm=float(np.nanmedian(working_area_error(truth, T))), model=f"{len(model)}/{n_true}",
+               T_mm=float(np.nanmedian(working_area)), model=f"{len(model)}/{n_true}",
                tracked=float(tracked[seen].mean()) if seen.any() else float("nan"))
     if tracked.sum() >= 10:
         xyz, true = path["xyz"][tracked], truth["tool_centroid"][tracked]

@@ -122,10 +122,7 @@ def scene():
 
 
 def _working_area_errors(scene, T):
-    centre_per_frame = bundle.apply_per_frame(np.linalg.inv(scene["T_true"]), np.tile(scene["markers_first"].mean(0), (len(T), 1)))
-    position = np.linalg.norm(bundle.apply_per_frame(T, centre_per_frame) - scene["markers_first"].mean(0), axis=1)
-    relative = np.einsum("kji,kjl->kil", scene["T_true"][:, :3, :3], T[:, :3, :3])
-    return position, np.degrees(Rotation.from_matrix(relative).magnitude())
+    return bundle.transform_error(T, scene["T_true"], scene["markers_first"].mean(0))
 
 
 def _without_frame0_noise(scene, T, good):

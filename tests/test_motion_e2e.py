@@ -10,7 +10,6 @@ import warnings
 import numpy as np
 import pytest
 from scipy import signal
-from scipy.spatial.transform import Rotation
 
 from tremor import background, bundle, io, rigid, tool
 from tremor.calibration import StereoRig
@@ -98,12 +97,7 @@ def static_session(tmp_path_factory):
 
 def _working_area_errors(truth, T):
     """Per frame: error (mm) of T at the holder's centre and rotation error (deg)."""
-    T_true = truth["T_to_first"]
-    centre = truth["background_markers"].mean(0)
-    in_frame = bundle.apply_per_frame(np.linalg.inv(T_true), np.tile(centre, (len(T), 1)))
-    position = np.linalg.norm(bundle.apply_per_frame(T, in_frame) - centre, axis=1)
-    relative = np.einsum("kji,kjl->kil", T_true[:, :3, :3], T[:, :3, :3])
-    return position, np.degrees(Rotation.from_matrix(relative).magnitude())
+    return bundle.transform_error(T, truth["T_to_first"], truth["background_markers"].mean(0))
 
 
 def _stabilised_residual(truth, T):

@@ -535,6 +535,35 @@ def bundle_adjust(
     }
 
 
+def transform_error(T_to_first: np.ndarray, T_true: np.ndarray, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Error of estimated transforms against true ones where it matters: at a point, and in rotation.
+
+    The translation of T alone is no fair figure: it carries the rotation
+    error times the lever arm to the camera centre. The point (the
+    background markers' centre, say) is carried into each frame by the true
+    transform and back by the estimate.
+
+    Parameters
+    ----------
+    T_to_first, T_true : (n_frames, 4, 4) ndarray
+        Estimated and true frame -> frame 0 transforms.
+    point : (3,) ndarray
+        Frame 0's coordinates, mm.
+
+    Returns
+    -------
+    position_mm : (n_frames,) ndarray
+        Distance of the point carried there and back from itself, mm.
+    rotation_deg : (n_frames,) ndarray
+        Angle of the rotation between estimate and truth, degrees.
+    """
+    point = np.asarray(point, dtype=float)
+    in_frame = apply_per_frame(np.linalg.inv(T_true), np.tile(point, (len(T_to_first), 1)))
+    position = np.linalg.norm(apply_per_frame(T_to_first, in_frame) - point, axis=1)
+    relative = np.einsum("kji,kjl->kil", T_true[:, :3, :3], T_to_first[:, :3, :3])
+    return position, np.degrees(Rotation.from_matrix(relative).magnitude())
+
+
 def stabilisation_residual(T_to_first: np.ndarray, background: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """RMS distance per frame of the transformed background markers to ``reference``.
 
