@@ -158,55 +158,57 @@ def test_a_chunk_without_background_is_fine_but_a_video_without_is_not(tmp_path,
 
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
+    """(recall, false fraction, median centre error px) per (seed, camera, kind), seeds 1-3, 30 frames."""
     simulate = pytest.importorskip("tremor.simulate")
-    out = tmp_path_factory.mktemp("sim")
-    session_dir, truth_path = simulate.simulate_session(out, "s1", condition="manual", seed=1, n_frames=30)
-    models = colour.fit_marker_models(session_dir / "Color_Markers")
-    result = detection.detect_video(session_dir / "left_video.avi", session_dir / "right_video.avi", models)
-    truth, _ = io.read_h5(truth_path)
     scores = {}
-    for camera in ("left", "right"):
-        for kind in ("background", "tool"):
-            centres, visible, found = truth[f"{kind}_blob_px_{camera}"], truth[f"{kind}_visible_{camera}"], result[camera][kind]
-            hits, needed, false, errors = 0, 0, 0, []
-            for frame in range(centres.shape[0]):
-                here = found["frame"] == frame
-                points = np.column_stack([found["x"][here], found["y"][here]])
-                dist = np.nan_to_num(np.linalg.norm(points[None] - centres[frame][:, None], axis=2), nan=np.inf)
-                for marker in np.flatnonzero(visible[frame] >= 0.5):
-                    needed += 1
-                    if dist.shape[1] and dist[marker].min() < 3:
-                        hits += 1
-                        errors.append(dist[marker].min())
-                false += int((dist.min(axis=0) >= 3).sum()) if dist.shape[1] else 0
-            scores[camera, kind] = (hits / needed, false / max(len(found["x"]), 1), float(np.median(errors)))
+    for seed in (1, 2, 3):
+        session_dir, truth_path = simulate.simulate_session(tmp_path_factory.mktemp("sim"), f"s{seed}",
+                                                            condition="manual", seed=seed, n_frames=30)
+        models = colour.fit_marker_models(session_dir / "Color_Markers")
+        result = detection.detect_video(session_dir / "left_video.avi", session_dir / "right_video.avi", models)
+        truth, _ = io.read_h5(truth_path)
+        for camera in ("left", "right"):
+            for kind in ("background", "tool"):
+                centres, visible = truth[f"{kind}_blob_px_{camera}"], truth[f"{kind}_visible_{camera}"]
+                found = result[camera][kind]
+                hits, needed, false, errors = 0, 0, 0, []
+                for frame in range(centres.shape[0]):
+                    here = found["frame"] == frame
+                    points = np.column_stack([found["x"][here], found["y"][here]])
+                    dist = np.nan_to_num(np.linalg.norm(points[None] - centres[frame][:, None], axis=2), nan=np.inf)
+                    for marker in np.flatnonzero(visible[frame] >= 0.5):
+                        needed += 1
+                        if dist.shape[1] and dist[marker].min() < 3:
+                            hits += 1
+                            errors.append(dist[marker].min())
+                    false += int((dist.min(axis=0) >= 3).sum()) if dist.shape[1] else 0
+                scores[seed, camera, kind] = (hits / needed, false / max(len(found["x"]), 1), float(np.median(errors)))
     return scores
 
 
 def test_simulated_background_recall_and_false(simulated):
-    for camera in ("left", "right"):
-        recall, false, _ = simulated[camera, "background"]
-        assert recall >= 0.99 and false < 0.01, (camera, simulated[camera, "background"])
+    for key in [key for key in simulated if key[2] == "background"]:
+        recall, false, _ = simulated[key]
+        assert recall >= 0.99 and false < 0.01, (key, simulated[key])
 
 
-@pytest.mark.xfail(strict=True, reason="measured (60 frames, seeds 1-3, both conditions): tool recall 95.9-100 %, "
-                   "false 0-0.55 %; all 17 misses are dots 50-66 % visible seen edge-on (facing 0.01-0.19): 16 "
-                   "with a blob region of 0-11 px under the colour model's area_min (6.5-11.5 px, 0.25 x the "
-                   "smallest annotated dot), one whose coarse candidate is a single downsampled pixel")
+@pytest.mark.xfail(strict=True, reason="measured (30 frames, seeds 1-3, manual): tool recall 98.75-100 %, false "
+                   "0-0.76 %; the one miss is a dot seen edge-on (seed 2 left, frame 25: 50 % visible, facing 0.01), "
+                   "the one false detection an 8 px blob (seed 3 right, frame 29)")
 def test_simulated_tool_recall_and_false(simulated):
-    for camera in ("left", "right"):
-        recall, false, _ = simulated[camera, "tool"]
-        assert recall >= 0.99 and false < 0.01, (camera, simulated[camera, "tool"])
+    for key in [key for key in simulated if key[2] == "tool"]:
+        recall, false, _ = simulated[key]
+        assert recall >= 0.99 and false < 0.01, (key, simulated[key])
 
 
 def test_simulated_background_centre_error(simulated):
-    for camera in ("left", "right"):
-        assert simulated[camera, "background"][2] <= 0.15, (camera, simulated)
+    for key in [key for key in simulated if key[2] == "background"]:
+        assert simulated[key][2] <= 0.15, (key, simulated)
 
 
 def test_simulated_tool_centre_error(simulated):
-    for camera in ("left", "right"):
-        assert simulated[camera, "tool"][2] <= 0.15, (camera, simulated)
+    for key in [key for key in simulated if key[2] == "tool"]:
+        assert simulated[key][2] <= 0.15, (key, simulated)
 
 
 def straddling_discs(centres, radius=6.0, supersample=8):
@@ -286,10 +288,53 @@ def test_coverage_is_re_spread_inside_chromas_2x2_blocks():
     for axes in ((2.0, 5.0), (5.0, 2.0)):
         image = ellipses(centres, axes)
         for name, min_px in (("block means", None), ("re-spread", 16.0)):
-            blobs = detection.detect_blobs(model, image, block_detail_min_px=min_px)
+            # No coverage floor: it is tested on its own, and costs these thin blobs on a flat grey
+            # (largest error 0.070 px re-spread, 0.122 block means).
+            blobs = detection.detect_blobs(model, image, block_detail_min_px=min_px, coverage_floor=0.0)
             found = np.column_stack([blobs["x"], blobs["y"]])
             assert len(found) == len(centres), (name, axes)
             errors[name].append(np.linalg.norm(found[None] - centres[:, None], axis=2).min(axis=1))
     old, new = np.concatenate(errors["block means"]), np.concatenate(errors["re-spread"])
     assert old.max() > 0.06 and new.max() < 0.05, (old.max(), new.max())
     assert new.mean() < old.mean(), (old.mean(), new.mean())
+
+
+def shaded_shaft_discs(centres, radius=6.0, half_width=10.0, rows=(40, 100, 160, 210), size=(320, 240), supersample=8):
+    """Green discs on horizontal steel shafts (shaded across, a specular line, a faint warm tint) over pink
+    tissue, drawn by area coverage, blurred like a lens, through MJPG's chroma subsampling."""
+    width, height = size
+    image = np.empty((height, width, 3), np.float32)
+    image[:] = (150, 160, 215)
+    y = np.arange(height, dtype=np.float32)
+    for row in rows:
+        u = (y - row) / half_width
+        on = np.abs(u) < 1
+        light = np.clip(0.5 * u + 0.85 * np.sqrt(np.clip(1 - u**2, 0, 1)), 0, 1)
+        level = 255 * (0.62 * (0.4 + 0.6 * light) + 0.45 * light**30)
+        image[on] = (level[on, None] * np.array([0.97, 1.0, 1.02], np.float32))[:, None, :]
+    yy, xx = np.mgrid[:height * supersample, :width * supersample]
+    cover = np.zeros((height, width), np.float32)
+    for x, y in centres:
+        fine = np.hypot((xx + 0.5) / supersample - 0.5 - x, (yy + 0.5) / supersample - 0.5 - y) <= radius
+        cover += fine.reshape(height, supersample, width, supersample).mean(axis=(1, 3))
+    mixed = image * (1 - cover[..., None]) + np.array(GREEN, np.float32) * cover[..., None]
+    return mjpg_chroma(np.clip(cv2.GaussianBlur(mixed, (0, 0), 0.8) + 0.5, 0, 255).astype(np.uint8))
+
+
+def test_a_shaded_shaft_beside_tissue_does_not_pull_the_centre():
+    """The surround's colour under the ring is interpolated, so the ring holds a little false coverage, on one side."""
+    rng = np.random.default_rng(3)
+    centres = np.array([(x + rng.uniform(0, 2), row + rng.uniform(-3.5, 3.5)) for x in (40, 100, 160, 220, 280)
+                        for row in (40, 100, 160, 210)])
+    image = shaded_shaft_discs(centres)
+    mask = np.zeros(image.shape[:2], np.uint8)
+    for x, y in centres:
+        cv2.circle(mask, (int(round(x * 16)), int(round(y * 16))), 6 * 16, 1, -1, shift=4)
+    model = colour.fit_colour_model([image], [mask.astype(bool)])
+    errors = {}
+    for name, floor in (("no floor", 0.0), ("default", None)):
+        blobs = detection.detect_blobs(model, image, **({} if floor is None else {"coverage_floor": floor}))
+        found = np.column_stack([blobs["x"], blobs["y"]])
+        assert len(found) == len(centres), name
+        errors[name] = np.linalg.norm(found[None] - centres[:, None], axis=2).min(axis=1)
+    assert errors["no floor"].max() > 0.15 and errors["default"].max() < 0.15, errors

@@ -108,9 +108,9 @@ def test_hidden_markers_follow_the_visible_fit(session):
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "tool blob centres 0.53 px from the true projections of the dots' centres (median; 0.10-0.14 px from the "
+    "tool blob centres 0.63 px from the true projections of the dots' centres (median; 0.07-0.11 px from the "
     "visible blobs' own centres, test_detection: a dot on the round shaft, seen obliquely or partly hidden, shows "
-    "its visible part, not its centre); the tool points within 1 mm of a true dot are 0.112 mm from it (median), "
+    "its visible part, not its centre); the tool points within 1 mm of a true dot are 0.115 mm from it (median), "
     "above 0.06 mm"))
 def test_tool_markers_median_error(session):
     points, truth = session["points"], session["truth"]

@@ -28,22 +28,22 @@ FPS = 30.0
 # even a perfect fit of the 4 seen ones is far from it after one rigid alignment (the tool rolls -71..40 deg); and
 # the detected tool blob centres scatter 0.1-1.5 px about the truth blobs (most for oblique markers).
 TOOL_MODEL_FAILS = (
-    "tool: model of 4 of 5 markers (the fifth is never detected in either camera: at most 0.55 of it is visible, "
-    "turned away, in frames 72-89 only; 0 blobs left, 1 right; and the true centroid of the other 4 is itself "
-    "0.109 mm RMS from tool_centroid after alignment); measured RMSE 0.142 mm after alignment (0.500 "
-    "unaligned); matched points, none of them the second instrument's, up to 0.54 mm from their marker "
-    "(triangulation depth error)")
+    "tool: model of 4 of 5 markers (the fifth is turned away: at most 0.44 of it is visible left, 0.55 right in "
+    "frames 88-89 only; 0 blobs left, 2 right; and the true centroid of the other 4 is itself 0.109 mm RMS from "
+    "tool_centroid after alignment); measured RMSE 0.135 mm after alignment (0.505 unaligned); matched points, "
+    "none of them the second instrument's (the worst 7.7 mm from its markers), up to 0.97 mm from their marker, "
+    "3 of 259 beyond 0.5 mm (triangulation depth error)")
 
 # Issue 6: a motionless instrument under the moving microscope should show <= 0.01 mm in the tremor band. The floor
 # is the depth noise of the tool markers' triangulation (the true transforms give the same) and it is the detector's:
 # on the truth blob centres the same fit gives 0.003 mm.
 STATIC_FLOOR_FAILS = (
-    "tool markers' depth noise: measured stabilised band RMS [0.0015 0.0020 0.0140] mm per axis ([0.0015 0.0019 "
-    "0.0141] with the true transforms, [0.0184 0.0207 0.0236] without compensation; 120 frames, seed 1). Bound at "
+    "tool markers' depth noise: measured stabilised band RMS [0.0015 0.0019 0.0156] mm per axis ([0.0015 0.0019 "
+    "0.0156] with the true transforms, [0.0185 0.0207 0.0244] without compensation; 120 frames, seed 1). Bound at "
     "0.1 px centre noise: disparity 0.14 px -> ~0.074 mm depth per marker at 185 mm, /sqrt(4) markers seen, "
-    "*sqrt(8/15) band -> ~0.027 mm. Detected centres scatter 0.04-0.06 px on the dots facing the cameras, 0.1-0.6 px "
-    "on oblique ones; weighing each observation by its marker's local scatter brings z to 0.015 mm; 0.01 mm needs "
-    "~0.03 px centres, and on noise-free renders MJPG alone leaves facing dots 0.034-0.041 px (0.021 uncompressed)")
+    "*sqrt(8/15) band -> ~0.027 mm. 0.01 mm needs ~0.03 px centres; with the shaft once rendered black at its "
+    "flanks, detected centres scattered 0.04-0.06 px on the dots facing the cameras, 0.1-0.6 px on oblique ones, "
+    "and on noise-free renders MJPG alone left facing dots 0.034-0.041 px (0.021 uncompressed)")
 
 
 def _rendered(out, name, n_frames, **scene):

@@ -357,3 +357,16 @@ def test_jpeg_quality_reaches_the_video(tmp_path):
                                                    jpeg_quality=quality, n_calibration_views=1)
         sizes[quality] = (session_dir / "left_video.avi").stat().st_size
     assert sizes[95] > 1.5 * sizes[30]
+
+
+def test_the_shaft_is_shaded_across_its_whole_width():
+    """Each strip of the shaft is full width from the tip on; only the cone narrows (the flanks were once black)."""
+    renderer = simulate.Renderer(simulate.Scene(seed=4, n_frames=2))
+    instrument = renderer.instruments[0]
+    for side in ("left", "right"):
+        camera = renderer.cameras[side]
+        canvas = np.zeros((camera.canvas_size[1], camera.canvas_size[0], 3), np.float32)
+        x0, y0, alpha = renderer._draw_instrument(canvas, camera, *renderer.pose(0, side), instrument, 0)[0]
+        shaft = canvas[y0:y0 + alpha.shape[0], x0:x0 + alpha.shape[1]][alpha > 0.99]
+        # The darkest strip is 0.4 x the steel's grey (0.24), a dot's green at least 0.3 x 0.78 (0.23).
+        assert shaft.max(axis=1).min() >= 0.2, side

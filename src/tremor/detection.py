@@ -24,10 +24,21 @@ each block along the interpolated, clipped coverage around
 seeds 1-6 (both conditions, 60 frames) from 0.09-0.14 to 0.08-0.12 px,
 background markers unchanged, and the motionless instrument's depth noise
 (seeds 1, 4, 5) down by 1-4 %, for ~5 % more detection time. Luma (full
-resolution in JPEG) did not help: on the simulated shaft (dark flanks, a
-bright stripe) the luma under a dot's edge is only guessed from around it,
-and unmixing it moved tool centres by -0.013..+0.010 px at best, 0.1-0.2 px
-worse when trusted.
+resolution in JPEG) did not help: on the simulated shaft (then rendered,
+by a bug, with black flanks and a bright stripe) the luma under a dot's
+edge is only guessed from around it, and unmixing it moved tool centres by
+-0.013..+0.010 px at best, 0.1-0.2 px worse when trusted.
+
+The surround's colour under a blob's edge is only interpolated, and on a
+shaded steel shaft beside tissue it is off by a few per cent of the
+marker's chroma: small false coverage over the whole ring, on one side.
+With the shaft rendered shaded across its width (the fix of that bug),
+the median tool centre error on seeds 4-6 (both conditions, 60 frames)
+was 0.10-0.16 px; subtracting a floor of 0.3 from every pixel's coverage
+took it to 0.07-0.10 px (0.4: 0.08-0.11; 0.5: 0.10-0.13), background
+markers unchanged at 0.04 px; the figures above are from before that fix.
+It costs thin, isolated blobs on a flat surround: 2 x 5 px
+ellipses on grey, 0.070 px largest error against 0.045 without.
 """
 from __future__ import annotations
 
@@ -279,6 +290,7 @@ def detect_blobs(
     centre_ring_px: int = 2,
     min_area_px: float = 4.0,
     block_detail_min_px: float | None = 16.0,
+    coverage_floor: float = 0.3,
     coarse: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """The marker blobs of one image.
@@ -292,8 +304,8 @@ def detect_blobs(
     ring of ``centre_ring_px`` around it (the partly covered, chroma-blurred
     edge pixels, which carry the sub-pixel information), each pixel weighted
     by the fraction of it the marker covers, unmixed from its chroma and
-    re-spread inside JPEG's 2x2 chroma blocks (:func:`_coverage`); on a
-    probability image, by the posterior.
+    re-spread inside JPEG's 2x2 chroma blocks (:func:`_coverage`), less
+    ``coverage_floor``; on a probability image, by the posterior.
 
     Parameters
     ----------
@@ -330,6 +342,13 @@ def detect_blobs(
         (down to ``min_area_px``) moved two slivers of 4 and 6 px on seed 6
         past 3 px from their dots' centres (false detections); none at 8 or
         16 px, and the larger blobs' centres the same.
+    coverage_floor : float
+        Subtracted from every pixel's unmixed coverage (clipped at 0) before
+        the centroid. The surround's colour under the ring is only
+        interpolated; on a shaded instrument beside tissue it is off by a
+        few per cent of the marker's chroma, and that false coverage, one
+        sided, summed over the ring's many pixels, pulls the centre. A floor
+        leaves a symmetric blur edge's centroid where it is.
     coarse : (h/d, w/d) float32, optional
         The coarse probability image, where the caller has it already.
 
@@ -421,7 +440,8 @@ def detect_blobs(
         # small for the interpolation between its blocks to mean anything.
         aligned = size % 2 == 0 and not (x0 % 2).any() and not (y0 % 2).any()
         detail = area >= block_detail_min_px if aligned and block_detail_min_px is not None else None
-        weights = np.where(ring, _coverage(pixels, inside & seeds, background, centre_ring_px, detail=detail), 0)
+        coverage = _coverage(pixels, inside & seeds, background, centre_ring_px, detail=detail)
+        weights = np.where(ring, np.maximum(coverage - np.float32(coverage_floor), 0), 0)
     weight, x, y, *_ = _patch_moments(weights, x0, y0)
     score = (probability * inside).sum(axis=(1, 2)) / np.maximum(area, 1)
     good = (

@@ -1005,8 +1005,10 @@ class Renderer:
                 normal = u * across + math.sqrt(1 - u * u) * towards
                 level = inst.grey * (0.4 + 0.6 * max(0.0, normal @ light)) + 0.45 * max(0.0, normal @ half) ** 30
                 o0, o1 = inst.radius * u0 * across, inst.radius * u1 * across
-                quad = _to_canvas(camera, np.array([cone + 0.2 * o0, far_c + o0, far_c + o1, cone + 0.2 * o1]))
-                cv2.fillPoly(colour, [np.round((quad - [x0, y0]) * 16).astype(np.int32)],
+                # Full width from the tip on; only the cone narrows.
+                strip = _to_canvas(camera, np.array([cone + 0.2 * o0, tip_c + o0, far_c + o0,
+                                                     far_c + o1, tip_c + o1, cone + 0.2 * o1]))
+                cv2.fillPoly(colour, [np.round((strip - [x0, y0]) * 16).astype(np.int32)],
                              (level * 0.97, level, level * 1.02), cv2.LINE_8, 4)
             a = alpha[..., None]
             region = canvas[y0:y0 + alpha.shape[0], x0:x0 + alpha.shape[1]]
