@@ -196,6 +196,54 @@ def test_a_nearly_symmetric_start_does_not_swap_the_markers():
     assert (track["n_markers_used"] >= 2).all()
 
 
+def test_a_marker_seen_only_beside_a_pair_is_modelled():
+    # Four dots round a shaft rolling +-50 degrees: the first three seen for a second, then only dots 1 and 2, then
+    # the fourth joins them and the last second shows only dots 2 and 3. Frames posed from the pair carry the roll
+    # extrapolated from the triples (here off by tens of degrees), so the fourth dot's points scattered in the model's
+    # coordinates, never gathered, and it was not modelled: the last 30 frames were lost (model of 3, tracked 0.667).
+    # Its linked track names it a marker. Its roll about the shaft stays unobservable (never seen with dot 0): it is
+    # modelled where the extrapolated roll puts it (the model 0.25-0.3 mm per marker off the truth after alignment).
+    angle = np.radians([90.0, 200.0, 320.0, 60.0])
+    body = np.stack([np.array([0.0, 1.8, 3.6, 5.4]), 0.6 * np.cos(angle), 0.6 * np.sin(angle)], 1)
+    n = 90
+    t = np.arange(n) / FPS
+    roll = np.radians(50) * np.sin(2 * np.pi * 0.6 * t)
+    rng = np.random.default_rng(0)
+    xyz, frame, truth_index = [], [], []
+    for i in range(n):
+        seen = [0, 1, 2] if i < 30 else [1, 2] if i < 50 else [1, 2, 3] if i < 60 else [2, 3]
+        pose = np.eye(4)
+        pose[:3, :3] = (Rotation.from_rotvec([0.3, 0.2, 0.1]) * Rotation.from_rotvec([roll[i], 0.0, 0.0])).as_matrix()
+        pose[:3, 3] = WORKING_POINT + [0.5 * t[i], 0.2 * np.sin(t[i]), 0.0] + 0.05 * np.sin(2 * np.pi * 8 * t[i])
+        xyz.append(apply(pose, body[seen]) + rng.normal(0, 0.02, (len(seen), 3)))
+        frame += [i] * len(seen)
+        truth_index += seen
+    xyz, frame = np.concatenate(xyz), np.array(frame)
+    model = tool.learn_tool_model(xyz, frame, n, marker_count=4)
+    track = tool.track_tool(model, xyz, frame, n)
+    assert model.shape == (4, 3)
+    assert (track["n_markers_used"] >= 2).all()
+    # Every point matched, one fixed labelling from true dots to model rows.
+    index = track["marker_index"]
+    assert (index >= 0).all()
+    assert len({(true, row) for true, row in zip(truth_index, index)}) == 4
+
+
+def test_a_marker_passing_where_another_hid_keeps_its_own_track():
+    # Two dots 1.8 mm apart along a shaft moving along it at 0.4 mm per frame; the leading dot hides from frame 10.
+    # Four frames later the trailing dot stands 0.2 mm from where the hidden one was last seen, nearer than its own
+    # previous place (0.4 mm): linked by distance alone it took over the hidden dot's track (two markers on one track,
+    # which split the instrument's rigid group on a rendered session and lost 40 % of its frames).
+    n = 20
+    x = 0.4 * np.arange(n)
+    xyz = np.concatenate([np.stack([x, np.zeros(n), np.zeros(n)], 1),
+                          np.stack([x[:10] + 1.8, np.zeros(10), np.zeros(10)], 1)])
+    frame = np.concatenate([np.arange(n), np.arange(10)])
+    track = tool.link_tracks(xyz, frame, n, link_mm=1.0, max_skip=5, skip_cost_mm=0.1)
+    assert len(np.unique(track[:n])) == 1
+    assert not np.isin(track[n:], track[:n]).any()
+
+
 def test_gaps_short_filled_long_nan(moving):
     traj = moving["traj"]
     assert traj["filled"][120:122].all() and np.isfinite(traj["xyz"][120:122]).all()
@@ -241,8 +289,8 @@ def _band_rms_per_axis(xyz, n=250):
 @pytest.mark.xfail(strict=True, reason=(
     "issue 6 target 0.01 mm is below the physics bound: 0.1 px centre noise -> 0.14 px disparity -> ~0.074 mm depth "
     "per marker at 185 mm, /sqrt(5) markers, *sqrt(8/15) band -> ~0.024 mm (more when markers hide). Measured "
-    "stabilised [0.0040 0.0042 0.0264] mm per axis, z being the depth noise (without compensation [0.0184 0.0051 "
-    "0.0266])"))
+    "stabilised [0.0040 0.0042 0.0262] mm per axis, z being the depth noise (without compensation [0.0185 0.0051 "
+    "0.0263])"))
 def test_noise_floor_motionless_instrument(moving):
     data = tool_scene(moving=False)
     T = moving["motion"]["T_to_first"]  # same microscope motion and background

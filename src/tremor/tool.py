@@ -36,7 +36,12 @@ position stays each frame's own: the whole set's centroid lies off the
 shaft's line and swings with the rotation.
 Markers never seen with the seed frame's are added where unmatched points of
 frames posed from three markers (else two) gather in the model's
-coordinates (when ``marker_count`` is known).
+coordinates, failing that along a linked track that no marker matches (a
+marker seen only beside a pair, whose roll is extrapolated, scatters too
+widely to gather), when ``marker_count`` is known. While tracking, a point
+continuing a linked track keeps the marker its track was matched to: a
+pair's roll drifts, and its prediction may then gate the wrong dots, or an
+acquisition rename them.
 
 ``method="longest_track"`` reproduces the original prototype instead:
 nearest-neighbour linking of the triangulated points, longest track kept.
@@ -94,7 +99,7 @@ def _check_pixels(tool_xyz, tool_px_left, tool_px_right):
 
 
 def link_tracks(tool_xyz: np.ndarray, tool_frame: np.ndarray, n_frames: int, *, link_mm: float = 1.0,
-                max_skip: int = 0) -> np.ndarray:
+                max_skip: int = 0, skip_cost_mm: float = 0.0) -> np.ndarray:
     """Nearest-neighbour linking of points frame to frame (the original's tracks).
 
     Parameters
@@ -109,6 +114,10 @@ def link_tracks(tool_xyz: np.ndarray, tool_frame: np.ndarray, n_frames: int, *, 
     max_skip : int
         Frames a track may miss and still be continued (0: consecutive
         frames only, as the original).
+    skip_cost_mm : float
+        Added to the distance per frame a track has missed when choosing
+        which track a point continues, mm: a marker passing where another
+        hid a few frames ago continues its own track.
 
     Returns
     -------
@@ -122,7 +131,9 @@ def link_tracks(tool_xyz: np.ndarray, tool_frame: np.ndarray, n_frames: int, *, 
         if active and len(current):
             previous = np.array([last_point[t] for t in active])
             distance = np.linalg.norm(previous[:, None] - tool_xyz[current][None], axis=2)
-            rows, cols = linear_sum_assignment(np.where(distance <= link_mm, distance, 1e6))
+            missed = i - 1 - np.array([last_frame[t] for t in active])
+            cost = distance + skip_cost_mm * missed[:, None]
+            rows, cols = linear_sum_assignment(np.where(distance <= link_mm, cost, 1e6))
             keep = distance[rows, cols] <= link_mm
             track[current[cols[keep]]] = np.array(active)[rows[keep]]
         for p in current:
@@ -574,6 +585,7 @@ def learn_tool_model(
     T_to_first: np.ndarray | None = None,
     link_mm: float = 1.0,
     max_skip: int = 5,
+    skip_cost_mm: float = 0.1,
     min_overlap: int = 30,
     rigid_tol_mm: float = 0.15,
     gate_mm: float = 1.0,
@@ -602,6 +614,8 @@ def learn_tool_model(
         Linking distance between consecutive frames, mm.
     max_skip : int
         Frames a marker may be missing and its track still continue.
+    skip_cost_mm : float
+        Linking cost per missed frame, mm (see :func:`link_tracks`).
     min_overlap : int
         Frames two tracks must share to be compared.
     rigid_tol_mm : float
@@ -636,7 +650,7 @@ def learn_tool_model(
         tool_px_left, tool_px_right = _check_pixels(tool_xyz, tool_px_left, tool_px_right)
     tool_xyz, tool_frame = _check_points(tool_xyz, tool_frame, n_frames)
     linked = apply_per_frame(T_to_first[tool_frame], tool_xyz) if T_to_first is not None else tool_xyz
-    track = link_tracks(linked, tool_frame, n_frames, link_mm=link_mm, max_skip=max_skip)
+    track = link_tracks(linked, tool_frame, n_frames, link_mm=link_mm, max_skip=max_skip, skip_cost_mm=skip_cost_mm)
     labels = _rigid_groups(tool_xyz, tool_frame, track, min_overlap=min_overlap, rigid_tol_mm=rigid_tol_mm)
     point_group = labels[track] if len(track) else np.zeros(0, dtype=int)
     best, best_score = None, 0
@@ -668,6 +682,9 @@ def learn_tool_model(
         fitted = track_tool(model, tool_xyz, tool_frame, n_frames, T_to_first=T_to_first, gate_mm=gate_mm,
                             max_gap=0, start_frame=seed_frame, **pixels)
         model = _model_from_poses(model, tool_xyz, tool_frame, fitted, min_markers=3)
+        # A marker added where the instrument's points never come again (placed from a wrongly posed run) would only
+        # shift the centroid: dropped, and its place left to be grown anew.
+        model, fitted = _drop_unmatched(model, fitted, tool_frame, min_points=3)
         before = len(model)
         if marker_count is not None and len(model) < marker_count:
             # Frames posed from a pair carry its roll from the previous frame: their points land off the marker.
@@ -675,6 +692,16 @@ def learn_tool_model(
                 model = _grow_model(model, tool_xyz, tool_frame, track, fitted, gate_mm=gate_mm,
                                     cluster_mm=grow_cluster_mm, min_frames=grow_min_frames, max_markers=marker_count,
                                     min_markers=posed_from)
+        if marker_count is not None and len(model) == before < marker_count and passes >= refinements:
+            # Only once gatherings add no more: a track's median, from frames posed from a pair, is the rougher
+            # place. The instrument's own tracks first; a track of no rigid group (seen with the others too briefly
+            # to be grouped) needs as many frames as a gathering.
+            sizes = np.bincount(labels[labels >= 0])
+            own = set(np.flatnonzero(labels == best).tolist())
+            alone = np.flatnonzero((labels < 0) | (sizes[np.maximum(labels, 0)] == 1) & (labels != best))
+            needed = {**{t: 3 for t in sorted(own)}, **{int(t): grow_min_frames for t in alone}}
+            model = _grow_from_tracks(model, tool_xyz, tool_frame, track, needed, fitted, grouped=own, gate_mm=gate_mm,
+                                      rigid_tol_mm=rigid_tol_mm)
         grown = len(model) > before
         if rig is not None:
             model = _refine_model(model, rig, tool_px_left, tool_px_right, tool_frame, fitted)
@@ -730,6 +757,76 @@ def _grow_model(model, tool_xyz, tool_frame, track, fitted, *, gate_mm, cluster_
         taken |= np.linalg.norm(body - model[-1], axis=1) <= gate_mm
         taken[members] = True
     return model
+
+
+def _grow_from_tracks(model, tool_xyz, tool_frame, track, needed, fitted, *, grouped, gate_mm, rigid_tol_mm,
+                      min_fraction=0.6):
+    """A marker from a linked track that no model marker matches, placed at its median in the model's coordinates.
+
+    A marker seen with the modelled ones only in frames posed from a pair
+    lands wherever the pair's roll, carried from the prediction, puts it: its
+    points scatter too widely to gather (:func:`_grow_model`), yet its track
+    (one marker followed frame to frame) names it. ``needed`` maps each
+    candidate track, in order, to the frames it must be unmatched in: its
+    points in frames posed from three or more markers are used when that
+    many exist, else those posed from two; it is added when
+    ``min_fraction`` of those lie within ``gate_mm`` of their median (not two
+    markers linked into one), the median lies beyond ``gate_mm`` of every
+    marker and, for a track not in ``grouped`` (the instrument's rigid
+    group), its distance to each matched marker seen in that many of those
+    frames varies by at most ``rigid_tol_mm`` (standard deviation; a second
+    instrument's does more, whatever the roll). The first such track is
+    added, one only: the next is placed from the poses it changes.
+    """
+    posed = np.isfinite(fitted["pose"]).all((1, 2))
+    matched = np.flatnonzero(fitted["marker_index"] >= 0)
+    point_of = {(f, r): k for f, r, k in zip(tool_frame[matched], fitted["marker_index"][matched], matched)}
+    for t, min_frames in needed.items():
+        own = (track == t) & (fitted["marker_index"] < 0) & posed[tool_frame]
+        for posed_from in (3, 2):
+            use = np.flatnonzero(own & (fitted["n_markers_used"] >= posed_from)[tool_frame])
+            if len(np.unique(tool_frame[use])) >= min_frames:
+                break
+        else:
+            continue
+        body = apply_per_frame(np.linalg.inv(fitted["pose"][tool_frame[use]]), tool_xyz[use])
+        centre = np.median(body, axis=0)
+        if (np.linalg.norm(body - centre, axis=1) <= gate_mm).mean() < min_fraction:
+            continue
+        if t not in grouped and not _rigid_to_model(tool_xyz, tool_frame, use, point_of, len(model), min_frames,
+                                                    rigid_tol_mm):
+            continue
+        if len(model) and np.linalg.norm(model - centre, axis=1).min() <= gate_mm:
+            continue
+        return np.vstack([model, centre])
+    return model
+
+
+def _drop_unmatched(model, fitted, tool_frame, *, min_points):
+    """The model without markers matched in fewer than ``min_points`` points; ``fitted`` renumbered to match."""
+    index = fitted["marker_index"]
+    keep = np.bincount(index[index >= 0], minlength=len(model)) >= min_points
+    if keep.all():
+        return model, fitted
+    index = np.where(index >= 0, np.where(keep, np.cumsum(keep) - 1, -1)[np.maximum(index, 0)], -1)
+    used = np.bincount(tool_frame[index >= 0], minlength=len(fitted["n_markers_used"]))
+    return model[keep], dict(fitted, marker_index=index, n_markers_used=used)
+
+
+def _rigid_to_model(tool_xyz, tool_frame, use, point_of, n_markers, min_frames, rigid_tol_mm):
+    """Whether the points ``use`` keep a constant distance to the matched markers.
+
+    Each marker matched (``point_of``: (frame, model row) -> point) in
+    ``min_frames`` or more of their frames counts, and one at least must: the
+    distance's standard deviation within ``rigid_tol_mm``.
+    """
+    spread = []
+    for row in range(n_markers):
+        pairs = [(k, point_of[f, row]) for k, f in zip(use, tool_frame[use]) if (f, row) in point_of]
+        if len(pairs) >= min_frames:
+            a, b = np.array(pairs).T
+            spread.append(np.std(np.linalg.norm(tool_xyz[a] - tool_xyz[b], axis=1)))
+    return bool(spread) and max(spread) <= rigid_tol_mm
 
 
 def _refine_model(model, rig, tool_px_left, tool_px_right, tool_frame, fitted, *, iterations=8, huber_px=0.6,
@@ -923,6 +1020,9 @@ def track_tool(
     marker_weights: bool = True,
     max_labellings: int = 6,
     ambiguous_mm: float = 0.1,
+    link_mm: float = 1.0,
+    link_skip: int = 5,
+    link_skip_cost_mm: float = 0.1,
 ) -> dict[str, np.ndarray]:
     """Fit the rigid model every frame to whichever of its markers are visible.
 
@@ -968,6 +1068,11 @@ def track_tool(
     ambiguous_mm : float
         Only labellings matching as many markers as the best and fitting
         within this RMS distance of it are followed, mm.
+    link_mm, link_skip, link_skip_cost_mm : float, int, float
+        Points are linked frame to frame in frame 0's coordinates as by
+        :func:`link_tracks` (``link_mm``, ``max_skip``, ``skip_cost_mm``); a
+        point continuing a track keeps the marker its track was last matched
+        to, unless the prediction matches three or more markers otherwise.
 
     Returns
     -------
@@ -999,9 +1104,12 @@ def track_tool(
         labellings = _labellings(model, tool_xyz[by_frame[start_frame]], inlier_mm)
         starts = [c[0] for c in labellings[:max_labellings]
                   if len(c[1]) == len(labellings[0][1]) and c[3] <= labellings[0][3] + ambiguous_mm]
+        # A marker keeps its identity along its linked track while the set seen changes around it.
+        links = link_tracks(apply_per_frame(motion[tool_frame], tool_xyz), tool_frame, n_frames, link_mm=link_mm,
+                            max_skip=link_skip, skip_cost_mm=link_skip_cost_mm)
         best = None
         for start_pose in starts or [None]:
-            followed = _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, gate_mm=gate_mm,
+            followed = _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, links, gate_mm=gate_mm,
                                inlier_mm=inlier_mm)
             score = (followed[1].sum(), -followed[3])
             if best is None or score > best[0]:
@@ -1045,12 +1153,14 @@ def _centroid_covariance(pose, pose_covariance, centroid):
     return jacobian @ pose_covariance @ jacobian.transpose(0, 2, 1)
 
 
-def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, *, gate_mm, inlier_mm, turn_count=8):
+def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, links, *, gate_mm, inlier_mm, turn_count=8):
     """Frame-to-frame tracking from ``start_frame`` (``start_pose`` its prediction, None: acquired), then backwards.
 
     Each prediction is the last tracked pose carried through the microscope
     motion and turned on at the rate of the last ``turn_count`` frames of
-    three or more markers (see :func:`_turn_rate`).
+    three or more markers (see :func:`_turn_rate`). ``links`` (k,) is each
+    point's track (:func:`link_tracks`): a point on a track already matched
+    carries that marker's identity into the frame (see :func:`_fit_frame`).
 
     Returns
     -------
@@ -1068,6 +1178,7 @@ def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, *, gate_
     last = None
     turned = collections.deque(maxlen=turn_count)
     turned_forward = []
+    row_of_link = {}
     for i in list(range(start_frame, n_frames)) + list(range(start_frame - 1, -1, -1)):
         if i == start_frame - 1:
             last = start_frame if used[start_frame] >= 2 else None
@@ -1088,9 +1199,11 @@ def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, *, gate_
             if turn is not None:
                 predicted_pose[:3, :3] = (motion[i][:3, :3].T @ Rotation.from_rotvec(turn * (i - last)).as_matrix()
                                           @ motion[last][:3, :3] @ pose[last][:3, :3])
-        transform, rows, cols = _fit_frame(model, points, predicted_pose, gate_mm=gate_mm, inlier_mm=inlier_mm)
+        known = {c: row_of_link[link] for c, link in enumerate(links[points_index]) if link in row_of_link}
+        transform, rows, cols = _fit_frame(model, points, predicted_pose, known, gate_mm=gate_mm, inlier_mm=inlier_mm)
         if transform is None:
             continue
+        row_of_link.update(zip(links[points_index[cols]].tolist(), rows.tolist()))
         pose[i] = transform
         used[i] = len(rows)
         if len(rows) >= 3:
@@ -1160,11 +1273,22 @@ def _acquire_pair(model, points, tol_mm):
     return transform
 
 
-def _fit_frame(model, points, predicted_pose, *, gate_mm, inlier_mm):
-    """One frame's pose: gated association to the prediction, else acquisition from triples (pairs for a pair)."""
+def _fit_frame(model, points, predicted_pose, known=None, *, gate_mm, inlier_mm):
+    """One frame's pose: gated association to the prediction, else acquisition from triples (pairs for a pair).
+
+    ``known`` maps point rows to the model rows their tracks carry: where
+    the prediction matches fewer than three markers, two or more such
+    identities override it (a pair's roll drifts, and the prediction then
+    gates the wrong dots), and an acquisition must agree with them.
+    """
     transform, rows, cols = None, np.zeros(0, dtype=int), np.zeros(0, dtype=int)
     if predicted_pose is not None:
         rows, cols = _associate(apply(predicted_pose, model), points, gate_mm)
+    carried_rows, carried_cols = _carried(known or {}, model, points, 2 * inlier_mm)
+    known = dict(zip(carried_cols, carried_rows))
+    contradicted = any(known.get(c, r) != r for r, c in zip(rows, cols))
+    if len(rows) < 3 and len(carried_rows) >= 2 and (contradicted or len(carried_rows) > len(rows)):
+        rows, cols = carried_rows, carried_cols
     if len(rows) < 3 and len(points) >= 3:
         near = None if predicted_pose is None else apply(predicted_pose, model.mean(0))
         acquired = _acquire(model, points, inlier_mm, near=near)
@@ -1173,7 +1297,8 @@ def _fit_frame(model, points, predicted_pose, *, gate_mm, inlier_mm):
             # A triple that fits only by renaming the predicted markers (an unmodelled marker standing in, or the
             # set turned end for end) must not override a tracked pair.
             kept = dict(zip(acquired_cols, acquired_rows))
-            if len(rows) < 2 or all(kept.get(c) == r for r, c in zip(rows, cols)):
+            if (len(rows) < 2 or all(kept.get(c) == r for r, c in zip(rows, cols))) and all(
+                    kept.get(c, r) == r for c, r in known.items()):
                 rows, cols = acquired_rows, acquired_cols
     if predicted_pose is None and len(rows) < 2 and len(model) == 2:
         predicted_pose = _acquire_pair(model, points, inlier_mm)
@@ -1194,6 +1319,26 @@ def _fit_frame(model, points, predicted_pose, *, gate_mm, inlier_mm):
     if len(rows) < 2:
         return None, rows, cols
     return transform, rows, cols
+
+
+def _carried(known, model, points, tol_mm):
+    """(model rows, point rows) of the identities carried by tracks; none unless one point per row, rigidly consistent.
+
+    Two markers' tracks may be linked into one where one hides as the other
+    passes near its last place: identities whose points' distances differ
+    from the model's by more than ``tol_mm`` are not trusted at all.
+    """
+    rows = np.array(list(known.values()), dtype=int)
+    cols = np.array(list(known.keys()), dtype=int)
+    empty = np.zeros(0, dtype=int)
+    if len(np.unique(rows)) < len(rows):
+        return empty, empty
+    i, j = np.triu_indices(len(rows), 1)
+    mismatch = np.abs(np.linalg.norm(points[cols[i]] - points[cols[j]], axis=1)
+                      - np.linalg.norm(model[rows[i]] - model[rows[j]], axis=1))
+    if (mismatch > tol_mm).any():
+        return empty, empty
+    return rows, cols
 
 
 def longest_track(tool_xyz: np.ndarray, tool_frame: np.ndarray, n_frames: int, *, link_mm: float = 1.0) -> dict:
