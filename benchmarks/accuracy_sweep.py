@@ -70,7 +70,8 @@ def run_session(job: tuple[int, str, str, int, str]) -> dict:
             pixels = dict(rig=rig, tool_px_left=points["tool_px_left"], tool_px_right=points["tool_px_right"])
             n_true = truth["tool_markers_body"].shape[0]
             model = tool.learn_tool_model(points["tool_xyz"], points["tool_frame"], n_frames, marker_count=n_true,
-                                          T_to_first=T, **pixels)
+                                          T_to_first=T, annotated=colour.annotated_masks(
+                                              session_dir / "Color_Markers", "tool"), **pixels)
             track = tool.track_tool(model, points["tool_xyz"], points["tool_frame"], n_frames, T_to_first=T,
                                     **pixels)
             path = tool.trajectory(track, T, fps)

@@ -47,7 +47,8 @@ STATIC_FLOOR_FAILS = (
 
 
 def _rendered(out, name, n_frames, **scene):
-    """A rendered session through colour models, detection, 3D points and motion compensation (true cameras)."""
+    """A rendered session through colour models, detection, 3D points and motion compensation (true cameras);
+    its instrument annotations."""
     session_dir, truth_path = simulate.simulate_session(out, name, seed=SEED, n_frames=n_frames, **scene)
     truth, _ = io.read_h5(truth_path)
     rig = StereoRig.from_h5(truth_path)
@@ -59,25 +60,25 @@ def _rendered(out, name, n_frames, **scene):
         motion = bundle.compensate(rig, points["background"], points["background_px_left"],
                                    points["background_px_right"], points["background_observed_left"],
                                    points["background_observed_right"], session=name)
-    return truth, rig, points, motion
+    return truth, rig, points, motion, colour.annotated_masks(session_dir / "Color_Markers", "tool")
 
 
-def _run_tool(rig, points, n_frames, marker_count, T):
+def _run_tool(rig, points, n_frames, marker_count, T, annotated):
     pixels = dict(rig=rig, tool_px_left=points["tool_px_left"], tool_px_right=points["tool_px_right"])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         model = tool.learn_tool_model(points["tool_xyz"], points["tool_frame"], n_frames, marker_count=marker_count,
-                                      T_to_first=T, **pixels)
+                                      T_to_first=T, annotated=annotated, **pixels)
         track = tool.track_tool(model, points["tool_xyz"], points["tool_frame"], n_frames, T_to_first=T, **pixels)
     return model, track
 
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
-    truth, rig, points, motion = _rendered(tmp_path_factory.mktemp("motion"), "motion", N_FRAMES,
-                                           second_instrument=True)
+    truth, rig, points, motion, annotated = _rendered(tmp_path_factory.mktemp("motion"), "motion", N_FRAMES,
+                                                      second_instrument=True)
     T = motion["T_to_first"]
-    model, track = _run_tool(rig, points, N_FRAMES, truth["tool_markers_body"].shape[0], T)
+    model, track = _run_tool(rig, points, N_FRAMES, truth["tool_markers_body"].shape[0], T, annotated)
     path = tool.trajectory(track, T, FPS)
     return {"truth": truth, "points": points, "motion": motion, "model": model, "track": track, "path": path}
 
@@ -85,11 +86,12 @@ def session(tmp_path_factory):
 @pytest.fixture(scope="module")
 def static_session(tmp_path_factory):
     """A motionless instrument under the moving microscope (issue 6): whatever the trajectory shows is noise."""
-    truth, rig, points, motion = _rendered(tmp_path_factory.mktemp("static"), "static", N_STATIC, static_tool=True)
+    truth, rig, points, motion, annotated = _rendered(tmp_path_factory.mktemp("static"), "static", N_STATIC,
+                                                      static_tool=True)
     T = motion["T_to_first"]
     marker_count = truth["tool_markers_body"].shape[0]
-    model, track = _run_tool(rig, points, N_STATIC, marker_count, T)
-    _, true_track = _run_tool(rig, points, N_STATIC, marker_count, truth["T_to_first"])
+    model, track = _run_tool(rig, points, N_STATIC, marker_count, T, annotated)
+    _, true_track = _run_tool(rig, points, N_STATIC, marker_count, truth["T_to_first"], annotated)
     return {"truth": truth, "model": model, "path": tool.trajectory(track, T, FPS),
             "raw": tool.trajectory(track, np.tile(np.eye(4), (N_STATIC, 1, 1)), FPS),
             "true_T": tool.trajectory(true_track, truth["T_to_first"], FPS)}

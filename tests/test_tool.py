@@ -244,6 +244,44 @@ def test_a_marker_passing_where_another_hid_keeps_its_own_track():
     assert not np.isin(track[n:], track[:n]).any()
 
 
+def test_the_annotated_instrument_is_modelled_not_the_one_seen_most():
+    # A second instrument held in view all session is seen more than the one annotated, which leaves the view for
+    # the last third: without the annotations its three dots were modelled (the most points).
+    n = 90
+    t = np.arange(n) / FPS
+    bodies = {"annotated": np.array([[0.0, 0.0, 0.0], [1.8, 0.3, 0.0], [3.6, -0.2, 0.4]]),
+              "second": np.array([[0.0, 0.0, 0.0], [2.5, 0.0, 0.5], [1.0, 1.5, 0.0]])}
+    frames = {"annotated": np.arange(60), "second": np.arange(n)}
+    xyz, frame, owner = [], [], []
+    for k, (name, body) in enumerate(bodies.items()):
+        for i in frames[name]:
+            pose = np.eye(4)
+            pose[:3, :3] = Rotation.from_rotvec([0.2 * np.sin(t[i] + k), 0.1 * k, 0.3 * t[i]]).as_matrix()
+            pose[:3, 3] = WORKING_POINT + [4.0 * k + 0.3 * t[i], 0.2 * np.sin(2 * t[i] + k), 0.0]
+            xyz.append(apply(pose, body))
+            frame += [i] * len(body)
+            owner += [name] * len(body)
+    xyz, frame, owner = np.concatenate(xyz), np.array(frame), np.array(owner)
+    # Pixels of a camera looking down the z axis, 20 px per mm; the right camera is 30 px to the left.
+    px_left = 20 * xyz[:, :2] + [320.0, 240.0]
+    px_right = px_left - [30.0, 0.0]
+    annotated = []
+    for annotated_frame, side in ((10, px_left), (40, px_right)):
+        mask = np.zeros((480, 640), bool)
+        for x, y in np.round(side[(frame == annotated_frame) & (owner == "annotated")]).astype(int):
+            mask[y - 4:y + 5, x - 4:x + 5] = True
+        annotated.append((annotated_frame, mask))
+
+    def distances(points):
+        return np.sort(np.linalg.norm(points[:, None] - points[None], axis=2).ravel())
+
+    for given, expected in (((), "second"), (annotated, "annotated")):
+        model = tool.learn_tool_model(xyz, frame, n, marker_count=3, tool_px_left=px_left, tool_px_right=px_right,
+                                      annotated=given)
+        assert model.shape == (3, 3)
+        assert np.abs(distances(model) - distances(bodies[expected])).max() < 1e-6, expected
+
+
 def test_gaps_short_filled_long_nan(moving):
     traj = moving["traj"]
     assert traj["filled"][120:122].all() and np.isfinite(traj["xyz"][120:122]).all()

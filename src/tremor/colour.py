@@ -164,6 +164,12 @@ def load_annotations(
     return images, masks, paths
 
 
+def annotated_masks(color_markers_dir: str | Path, kind: str) -> list[tuple[int, np.ndarray]]:
+    """Frame number and (h, w) bool marker mask of each annotated image of one kind (see :func:`load_annotations`)."""
+    _, masks, paths = load_annotations(color_markers_dir, kind)
+    return [(int(path.stem), mask) for path, mask in zip(paths, masks)]
+
+
 def disc_features(hue: np.ndarray, saturation: np.ndarray) -> np.ndarray:
     """OpenCV hue (0..179) and saturation (0..255) as points on the unit disc, (n, 2)."""
     angle = np.asarray(hue, float) * (2 * np.pi / N_HUE)

@@ -2,7 +2,10 @@
 
 The model is learnt from the session itself: triangulated green points are
 linked frame to frame into short tracks, tracks whose mutual distances stay
-constant belong to one rigid body, and the body seen most is the instrument.
+constant belong to one rigid body, and the body seen most is the instrument;
+given the annotated frames, only bodies with points on their marker masks
+count (a second green instrument, held in view all session, may be seen
+more than the one annotated).
 Its marker set is then fitted every frame to whichever markers are visible,
 each marker keeping its identity (its row in the model). The association is
 gated by the position predicted from the previous pose (carried through the
@@ -52,7 +55,7 @@ import collections
 import itertools
 import os
 import warnings
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -595,6 +598,7 @@ def learn_tool_model(
     rig: StereoRig | None = None,
     tool_px_left: np.ndarray | None = None,
     tool_px_right: np.ndarray | None = None,
+    annotated: Sequence[tuple[int, np.ndarray]] = (),
 ) -> np.ndarray:
     """Learn the instrument's rigid marker set from the session.
 
@@ -638,6 +642,11 @@ def learn_tool_model(
         With ``tool_px_left`` and ``tool_px_right``: poses and marker positions
         are refined on the pixels (see :func:`track_tool`).
     tool_px_left, tool_px_right : (k, 2) ndarray, optional
+    annotated : sequence of (frame, (h, w) bool ndarray)
+        The instrument's annotated frames (``Color_Markers/Tool``: frame
+        number and marker mask, from either camera). With the pixels given,
+        the rigid bodies with a point on a mask are the candidates, when
+        there are any.
 
     Returns
     -------
@@ -653,12 +662,15 @@ def learn_tool_model(
     track = link_tracks(linked, tool_frame, n_frames, link_mm=link_mm, max_skip=max_skip, skip_cost_mm=skip_cost_mm)
     labels = _rigid_groups(tool_xyz, tool_frame, track, min_overlap=min_overlap, rigid_tol_mm=rigid_tol_mm)
     point_group = labels[track] if len(track) else np.zeros(0, dtype=int)
-    best, best_score = None, 0
+    on_mask = (_on_annotation(tool_frame, tool_px_left, tool_px_right, annotated)
+               if tool_px_left is not None else np.zeros(len(tool_frame), bool))
+    best, best_score = None, (False, 0)
     for group in np.unique(labels[labels >= 0]):
         members = np.flatnonzero(labels == group)
         if len(members) < 2:
             continue
-        score = int((point_group == group).sum())
+        in_group = point_group == group
+        score = (bool(on_mask[in_group].any()), int(in_group.sum()))
         if score > best_score:
             best, best_score = group, score
     if best is None:
@@ -757,6 +769,18 @@ def _grow_model(model, tool_xyz, tool_frame, track, fitted, *, gate_mm, cluster_
         taken |= np.linalg.norm(body - model[-1], axis=1) <= gate_mm
         taken[members] = True
     return model
+
+
+def _on_annotation(tool_frame, tool_px_left, tool_px_right, annotated):
+    """(k,) bool: the point's pixel, left or right, lies on its frame's annotated marker mask."""
+    hit = np.zeros(len(tool_frame), bool)
+    for frame, mask in annotated:
+        here = np.flatnonzero(tool_frame == frame)
+        for px in (tool_px_left[here], tool_px_right[here]):
+            col, row = np.round(np.nan_to_num(px, nan=-1.0)).astype(int).T
+            inside = (col >= 0) & (row >= 0) & (col < mask.shape[1]) & (row < mask.shape[0])
+            hit[here[inside]] |= mask[row[inside], col[inside]]
+    return hit
 
 
 def _grow_from_tracks(model, tool_xyz, tool_frame, track, needed, fitted, *, grouped, gate_mm, rigid_tol_mm,

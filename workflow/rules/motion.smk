@@ -20,17 +20,19 @@ rule transforms:
 
 rule trajectory:
     input:
-        code=code("tool", "validate"),
+        code=code("tool", "validate", "colour"),
         points3d=result("points3d.h5"),
         transforms=result("transforms.h5"),
         calibration=result("calibration.h5"),
         session_yaml=session_file("session.yaml"),
         left_video=session_file("left_video.avi"),
+        marker_annotations=marker_annotations,
     output:
         result("trajectory.h5"),
     params:
         session_defaults=config["session_defaults"],
         trajectory=config["trajectory"],
+        color_markers=color_markers_dir,
     log:
         log("trajectory"),
     threads: 1

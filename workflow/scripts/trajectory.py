@@ -1,6 +1,6 @@
 from pathlib import Path
 
-from tremor import io, tool, validate
+from tremor import colour, io, tool, validate
 from tremor.calibration import StereoRig
 
 io.log_to(snakemake.log[0])
@@ -15,7 +15,8 @@ params = snakemake.params.trajectory
 observations = {"rig": rig, "tool_px_left": points["tool_px_left"], "tool_px_right": points["tool_px_right"]}
 model = tool.learn_tool_model(
     points["tool_xyz"], points["tool_frame"], len(T_to_first),
-    marker_count=meta.get("tool", {}).get("marker_count"), T_to_first=T_to_first, **observations,
+    marker_count=meta.get("tool", {}).get("marker_count"), T_to_first=T_to_first,
+    annotated=colour.annotated_masks(snakemake.params.color_markers, "tool"), **observations,
 )
 track = tool.track_tool(
     model, points["tool_xyz"], points["tool_frame"], len(T_to_first),
