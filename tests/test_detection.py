@@ -211,9 +211,8 @@ def test_simulated_tool_centre_error(simulated):
         assert simulated[key][2] <= 0.15, (key, simulated)
 
 
-def straddling_discs(centres, radius=6.0, supersample=8):
-    """Green discs drawn by area coverage across the grey/pink edge of the disc scene, blurred like a lens."""
-    image, _ = disc_scene(GREEN, [])
+def green_discs_on(image, centres, radius=6.0, supersample=8):
+    """Green discs drawn by area coverage on a (h, w, 3) image, blurred like a lens; uint8."""
     height, width = image.shape[:2]
     yy, xx = np.mgrid[:height * supersample, :width * supersample]
     cover = np.zeros((height, width), np.float32)
@@ -222,6 +221,11 @@ def straddling_discs(centres, radius=6.0, supersample=8):
         cover += fine.reshape(height, supersample, width, supersample).mean(axis=(1, 3))
     mixed = image * (1 - cover[..., None]) + np.array(GREEN, np.float32) * cover[..., None]
     return np.clip(cv2.GaussianBlur(mixed.astype(np.float32), (0, 0), 0.8) + 0.5, 0, 255).astype(np.uint8)
+
+
+def straddling_discs(centres):
+    """Green discs across the grey/pink edge of the disc scene."""
+    return green_discs_on(disc_scene(GREEN, [])[0], centres)
 
 
 def test_centre_of_a_marker_on_two_backgrounds(models):
@@ -299,9 +303,9 @@ def test_coverage_is_re_spread_inside_chromas_2x2_blocks():
     assert new.mean() < old.mean(), (old.mean(), new.mean())
 
 
-def shaded_shaft_discs(centres, radius=6.0, half_width=10.0, rows=(40, 100, 160, 210), size=(320, 240), supersample=8):
+def shaded_shaft_discs(centres, half_width=10.0, rows=(40, 100, 160, 210), size=(320, 240)):
     """Green discs on horizontal steel shafts (shaded across, a specular line, a faint warm tint) over pink
-    tissue, drawn by area coverage, blurred like a lens, through MJPG's chroma subsampling."""
+    tissue, through MJPG's chroma subsampling."""
     width, height = size
     image = np.empty((height, width, 3), np.float32)
     image[:] = (150, 160, 215)
@@ -312,13 +316,7 @@ def shaded_shaft_discs(centres, radius=6.0, half_width=10.0, rows=(40, 100, 160,
         light = np.clip(0.5 * u + 0.85 * np.sqrt(np.clip(1 - u**2, 0, 1)), 0, 1)
         level = 255 * (0.62 * (0.4 + 0.6 * light) + 0.45 * light**30)
         image[on] = (level[on, None] * np.array([0.97, 1.0, 1.02], np.float32))[:, None, :]
-    yy, xx = np.mgrid[:height * supersample, :width * supersample]
-    cover = np.zeros((height, width), np.float32)
-    for x, y in centres:
-        fine = np.hypot((xx + 0.5) / supersample - 0.5 - x, (yy + 0.5) / supersample - 0.5 - y) <= radius
-        cover += fine.reshape(height, supersample, width, supersample).mean(axis=(1, 3))
-    mixed = image * (1 - cover[..., None]) + np.array(GREEN, np.float32) * cover[..., None]
-    return mjpg_chroma(np.clip(cv2.GaussianBlur(mixed, (0, 0), 0.8) + 0.5, 0, 255).astype(np.uint8))
+    return mjpg_chroma(green_discs_on(image, centres))
 
 
 def test_a_shaded_shaft_beside_tissue_does_not_pull_the_centre():
