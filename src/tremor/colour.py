@@ -165,9 +165,14 @@ def load_annotations(
 
 
 def annotated_masks(color_markers_dir: str | Path, kind: str) -> list[tuple[int, np.ndarray]]:
-    """Frame number and (h, w) bool marker mask of each annotated image of one kind (see :func:`load_annotations`)."""
-    _, masks, paths = load_annotations(color_markers_dir, kind)
-    return [(int(path.stem), mask) for path, mask in zip(paths, masks)]
+    """Frame number and (h, w) bool marker mask of each annotated frame of one kind, in frame order.
+
+    The masks only (the images are the colour model's, checked by :func:`load_annotations`).
+    """
+    if kind not in KIND_FOLDERS:
+        raise io.InputError(f"unknown marker kind {kind!r} (expected one of {', '.join(KIND_FOLDERS)})")
+    masks = io.numbered_images(Path(color_markers_dir) / KIND_FOLDERS[kind] / "binary_masks")
+    return [(number, io.read_mask(path)) for number, path in masks.items()]
 
 
 def disc_features(hue: np.ndarray, saturation: np.ndarray) -> np.ndarray:
