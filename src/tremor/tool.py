@@ -692,7 +692,8 @@ def learn_tool_model(
     while passes < refinements or (grown and passes < refinements + (marker_count or 0)):
         passes += 1
         fitted = track_tool(model, tool_xyz, tool_frame, n_frames, T_to_first=T_to_first, gate_mm=gate_mm,
-                            max_gap=0, start_frame=seed_frame, **pixels)
+                            max_gap=0, start_frame=seed_frame, link_mm=link_mm, link_skip=max_skip,
+                            link_skip_cost_mm=skip_cost_mm, **pixels)
         model = _model_from_poses(model, tool_xyz, tool_frame, fitted, min_markers=3)
         # A marker added where the instrument's points never come again (placed from a wrongly posed run) would only
         # shift the centroid: dropped, and its place left to be grown anew.
