@@ -44,6 +44,7 @@ colour:
 detection:
   threshold: 0.5                  # marker posterior that seeds a blob
   grow_threshold: 0.25            # posterior above which a pixel connected to a seed joins its blob
+  coverage_floor: 0.3             # subtracted from each pixel's marker coverage before the centre (a shaded edge's colour is only interpolated)
   coarse_threshold: 0.3           # posterior that starts a candidate in the coarse search
   downsample: 2                   # coarse search on an image this many times smaller
   progress_every: 0.1             # fraction of the video between progress lines in the log

@@ -60,6 +60,7 @@ properties:
     properties:
       threshold: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
       grow_threshold: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+      coverage_floor: {type: number, minimum: 0, exclusiveMaximum: 1}
       coarse_threshold: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
       downsample: {type: integer, minimum: 1, maximum: 4}
       progress_every: {type: number, exclusiveMinimum: 0, maximum: 1}
