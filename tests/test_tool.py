@@ -229,6 +229,68 @@ def test_a_marker_seen_only_beside_a_pair_is_modelled():
     assert len({(true, row) for true, row in zip(truth_index, index)}) == 4
 
 
+def test_a_chain_of_pairs_is_modelled():
+    # Four dots round a shaft rolling +-30 degrees, seen in pairs that hand over: dots 2 and 3, then 1 and 2, then 0
+    # and 1, three together for a few frames at each handover (as a rendered session with a second instrument).
+    # Dot 1 shares 29 frames with dot 2, short of the 30 that group two tracks, and stands beside the posed pair in
+    # only the 7 frames of the first handover, short of a gathering's 8: the pair alone was modelled and the
+    # instrument lost from the frame dot 3 left on (model of 2, tracked 0.56).
+    angle = np.radians([90.0, 200.0, 320.0, 60.0])
+    body = np.stack([np.array([3.6, 1.8, 5.4, 7.2]), 0.6 * np.cos(angle), 0.6 * np.sin(angle)], 1)
+    n = 90
+    t = np.arange(n) / FPS
+    roll = np.radians(30) * np.sin(2 * np.pi * 0.5 * t)
+    rng = np.random.default_rng(1)
+    xyz, frame, truth_index = [], [], []
+    for i in range(n):
+        seen = [2, 3] if i < 43 else [1, 2, 3] if i < 50 else [1, 2] if i < 63 else [0, 1, 2] if i < 72 else [0, 1]
+        pose = np.eye(4)
+        pose[:3, :3] = (Rotation.from_rotvec([0.3, 0.2, 0.1]) * Rotation.from_rotvec([roll[i], 0.0, 0.0])).as_matrix()
+        pose[:3, 3] = WORKING_POINT + [0.5 * t[i], 0.2 * np.sin(t[i]), 0.0] + 0.05 * np.sin(2 * np.pi * 8 * t[i])
+        xyz.append(apply(pose, body[seen]) + rng.normal(0, 0.02, (len(seen), 3)))
+        frame += [i] * len(seen)
+        truth_index += seen
+    xyz, frame = np.concatenate(xyz), np.array(frame)
+    model = tool.learn_tool_model(xyz, frame, n, marker_count=4)
+    track = tool.track_tool(model, xyz, frame, n)
+    assert model.shape == (4, 3)
+    assert (track["n_markers_used"] >= 2).all()
+    index = track["marker_index"]
+    assert (index >= 0).all()
+    assert len({(true, row) for true, row in zip(truth_index, index)}) == 4
+
+
+def test_a_marker_seen_twice_beside_three_then_beside_one_is_modelled():
+    # Five dots round a shaft: four seen for 38 frames, then the fifth with three of them for two frames, then only
+    # the fifth and dot 1. Its track is the instrument's (rigid to dot 1's over 52 frames), but it stood beside three
+    # modelled dots in two frames only and beside a posed pair in none: three were needed, it was not modelled and the
+    # last 50 frames were lost (model of 4, tracked 0.44). On a rendered session the frames posed from a pair that made
+    # up the count placed it 1-2 mm off (the roll carried drifts) and lost as many.
+    angle = np.radians([90.0, 200.0, 320.0, 60.0, 150.0])
+    body = np.stack([np.array([0.0, 1.8, 3.6, 5.4, 7.2]), 0.6 * np.cos(angle), 0.6 * np.sin(angle)], 1)
+    n = 90
+    t = np.arange(n) / FPS
+    roll = np.radians(30) * np.sin(2 * np.pi * 0.5 * t)
+    rng = np.random.default_rng(2)
+    xyz, frame, truth_index = [], [], []
+    for i in range(n):
+        seen = [0, 1, 2, 3] if i < 38 else [0, 1, 2, 4] if i < 40 else [1, 4]
+        pose = np.eye(4)
+        pose[:3, :3] = (Rotation.from_rotvec([0.3, 0.2, 0.1]) * Rotation.from_rotvec([roll[i], 0.0, 0.0])).as_matrix()
+        pose[:3, 3] = WORKING_POINT + [0.5 * t[i], 0.2 * np.sin(t[i]), 0.0] + 0.05 * np.sin(2 * np.pi * 8 * t[i])
+        xyz.append(apply(pose, body[seen]) + rng.normal(0, 0.02, (len(seen), 3)))
+        frame += [i] * len(seen)
+        truth_index += seen
+    xyz, frame = np.concatenate(xyz), np.array(frame)
+    model = tool.learn_tool_model(xyz, frame, n, marker_count=5)
+    track = tool.track_tool(model, xyz, frame, n)
+    assert model.shape == (5, 3)
+    assert (track["n_markers_used"] >= 2).all()
+    index = track["marker_index"]
+    assert (index >= 0).all()
+    assert len({(true, row) for true, row in zip(truth_index, index)}) == 5
+
+
 def test_a_marker_passing_where_another_hid_keeps_its_own_track():
     # Two dots 1.8 mm apart along a shaft moving along it at 0.4 mm per frame; the leading dot hides from frame 10.
     # Four frames later the trailing dot stands 0.2 mm from where the hidden one was last seen, nearer than its own

@@ -162,10 +162,8 @@ def _rigid_groups(tool_xyz, tool_frame, track, *, min_overlap, rigid_tol_mm, see
     points = {t: tool_xyz[track == t] for t in long_ids}
 
     def relation(a, b):
-        common, ia, ib = np.intersect1d(frames[a], frames[b], return_indices=True)
-        if len(common) < min_overlap:
-            return 0
-        return 1 if np.std(np.linalg.norm(points[a][ia] - points[b][ib], axis=1)) <= rigid_tol_mm else -1
+        return _track_relation(frames[a], points[a], frames[b], points[b], min_overlap=min_overlap,
+                               rigid_tol_mm=rigid_tol_mm)
 
     n = int(track.max()) + 1 if len(track) else 0
     labels = np.full(n, -1)
@@ -181,6 +179,18 @@ def _rigid_groups(tool_xyz, tool_frame, track, *, min_overlap, rigid_tol_mm, see
                 members.append(candidate)
         labels[members] = group
     return labels
+
+
+def _track_relation(frames_a, points_a, frames_b, points_b, *, min_overlap, rigid_tol_mm):
+    """Two tracks (frames (n,), points (n, 3) mm each): 1 rigid, -1 not, 0 sharing fewer than ``min_overlap`` frames.
+
+    Rigid: the standard deviation of their distance over the shared frames is
+    within ``rigid_tol_mm``.
+    """
+    common, ia, ib = np.intersect1d(frames_a, frames_b, return_indices=True)
+    if len(common) < min_overlap:
+        return 0
+    return 1 if np.std(np.linalg.norm(points_a[ia] - points_b[ib], axis=1)) <= rigid_tol_mm else -1
 
 
 def _project_pair(rig, xyz):
@@ -621,7 +631,9 @@ def learn_tool_model(
     skip_cost_mm : float
         Linking cost per missed frame, mm (see :func:`link_tracks`).
     min_overlap : int
-        Frames two tracks must share to be compared.
+        Frames two tracks must share to be compared (half as many for a track
+        of no rigid group against the modelled instrument's, while the model
+        is short of ``marker_count``).
     rigid_tol_mm : float
         Largest standard deviation of the distance between two tracks of one
         rigid body, mm.
@@ -707,12 +719,18 @@ def learn_tool_model(
                                     min_markers=posed_from)
         if marker_count is not None and len(model) == before < marker_count and passes >= refinements:
             # Only once gatherings add no more: a track's median, from frames posed from a pair, is the rougher
-            # place. The instrument's own tracks first; a track of no rigid group (seen with the others too briefly
-            # to be grouped) needs as many frames as a gathering.
+            # place. The instrument's own tracks first: two frames posed from three markers or more place one better
+            # than any number posed from a pair (the roll carried drifts: 0.7-1.7 mm off on a rendered session). Then
+            # the tracks of no rigid group rigid to them over a shorter overlap (a marker of a chain of pairs, seen
+            # with the posed ones a few frames only); any other track of no rigid group (seen with the others too
+            # briefly to be grouped) needs as many frames as a gathering.
             sizes = np.bincount(labels[labels >= 0])
             own = set(np.flatnonzero(labels == best).tolist())
             alone = np.flatnonzero((labels < 0) | (sizes[np.maximum(labels, 0)] == 1) & (labels != best))
-            needed = {**{t: 3 for t in sorted(own)}, **{int(t): grow_min_frames for t in alone}}
+            beside = _rigid_beside(tool_xyz, tool_frame, track, alone, sorted(own), min_overlap=min_overlap // 2,
+                                   rigid_tol_mm=rigid_tol_mm)
+            needed = {**{t: (2, 3) for t in sorted(own)}, **{t: (3, 3) for t in beside},
+                      **{int(t): (grow_min_frames,) * 2 for t in alone if t not in beside}}
             model = _grow_from_tracks(model, tool_xyz, tool_frame, track, needed, fitted, grouped=own, gate_mm=gate_mm,
                                       rigid_tol_mm=rigid_tol_mm)
         grown = len(model) > before
@@ -792,9 +810,9 @@ def _grow_from_tracks(model, tool_xyz, tool_frame, track, needed, fitted, *, gro
     lands wherever the pair's roll, carried from the prediction, puts it: its
     points scatter too widely to gather (:func:`_grow_model`), yet its track
     (one marker followed frame to frame) names it. ``needed`` maps each
-    candidate track, in order, to the frames it must be unmatched in: its
-    points in frames posed from three or more markers are used when that
-    many exist, else those posed from two; it is added when
+    candidate track, in order, to the frames it must be unmatched in, posed
+    from three or more markers and from two: its points in the first are
+    used when that many exist, else those in both; it is added when
     ``min_fraction`` of those lie within ``gate_mm`` of their median (not two
     markers linked into one), the median lies beyond ``gate_mm`` of every
     marker and, for a track not in ``grouped`` (the instrument's rigid
@@ -806,9 +824,9 @@ def _grow_from_tracks(model, tool_xyz, tool_frame, track, needed, fitted, *, gro
     posed = np.isfinite(fitted["pose"]).all((1, 2))
     matched = np.flatnonzero(fitted["marker_index"] >= 0)
     point_of = {(f, r): k for f, r, k in zip(tool_frame[matched], fitted["marker_index"][matched], matched)}
-    for t, min_frames in needed.items():
+    for t, counts in needed.items():
         own = (track == t) & (fitted["marker_index"] < 0) & posed[tool_frame]
-        for posed_from in (3, 2):
+        for posed_from, min_frames in zip((3, 2), counts):
             use = np.flatnonzero(own & (fitted["n_markers_used"] >= posed_from)[tool_frame])
             if len(np.unique(tool_frame[use])) >= min_frames:
                 break
@@ -825,6 +843,27 @@ def _grow_from_tracks(model, tool_xyz, tool_frame, track, needed, fitted, *, gro
             continue
         return np.vstack([model, centre])
     return model
+
+
+def _rigid_beside(tool_xyz, tool_frame, track, candidates, members, *, min_overlap, rigid_tol_mm):
+    """The candidate tracks rigid to one of ``members`` at least and to none not (see :func:`_track_relation`).
+
+    A shorter ``min_overlap`` than the grouping's: only a track left out of
+    every rigid group, and placed only when the model is still short of
+    markers, is tested against the modelled instrument's tracks.
+    """
+    lengths = np.bincount(track)
+    tracks = {t: (tool_frame[track == t], tool_xyz[track == t])
+              for t in [*members, *(c for c in candidates if lengths[c] >= min_overlap)]}
+    beside = []
+    for t in candidates:
+        if lengths[t] < min_overlap:
+            continue
+        relations = [_track_relation(*tracks[t], *tracks[m], min_overlap=min_overlap, rigid_tol_mm=rigid_tol_mm)
+                     for m in members]
+        if 1 in relations and -1 not in relations:
+            beside.append(int(t))
+    return beside
 
 
 def _drop_unmatched(model, fitted, tool_frame, *, min_points):
