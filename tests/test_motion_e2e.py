@@ -30,7 +30,7 @@ FPS = 30.0
 TOOL_MODEL_FAILS = (
     "tool: model of 4 of 5 markers (the fifth is turned away: at most 0.44 of it is visible left, 0.55 right in "
     "frames 88-89 only; 0 blobs left, 2 right; and the true centroid of the other 4 is itself 0.109 mm RMS from "
-    "tool_centroid after alignment); measured RMSE 0.135 mm after alignment (0.505 unaligned); matched points, "
+    "tool_centroid after alignment); measured RMSE 0.134 mm after alignment (0.502 unaligned); matched points, "
     "none of them the second instrument's (the worst 7.7 mm from its markers), up to 0.97 mm from their marker, "
     "3 of 259 beyond 0.5 mm (triangulation depth error)")
 
@@ -38,8 +38,8 @@ TOOL_MODEL_FAILS = (
 # is the depth noise of the tool markers' triangulation (the true transforms give the same) and it is the detector's:
 # on the truth blob centres the same fit gives 0.003 mm.
 STATIC_FLOOR_FAILS = (
-    "tool markers' depth noise: measured stabilised band RMS [0.0015 0.0019 0.0156] mm per axis ([0.0015 0.0019 "
-    "0.0156] with the true transforms, [0.0185 0.0207 0.0244] without compensation; 120 frames, seed 1). Bound at "
+    "tool markers' depth noise: measured stabilised band RMS [0.0015 0.0020 0.0158] mm per axis ([0.0015 0.0019 "
+    "0.0158] with the true transforms, [0.0185 0.0208 0.0243] without compensation; 120 frames, seed 1). Bound at "
     "0.1 px centre noise: disparity 0.14 px -> ~0.074 mm depth per marker at 185 mm, /sqrt(4) markers seen, "
     "*sqrt(8/15) band -> ~0.027 mm. 0.01 mm needs ~0.03 px centres; with the shaft once rendered black at its "
     "flanks, detected centres scattered 0.04-0.06 px on the dots facing the cameras, 0.1-0.6 px on oblique ones, "

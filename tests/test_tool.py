@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import sparse
 from scipy.signal import butter, sosfiltfilt
 from scipy.spatial.transform import Rotation
 
@@ -229,6 +230,24 @@ def test_a_marker_seen_only_beside_a_pair_is_modelled():
     assert len({(true, row) for true, row in zip(truth_index, index)}) == 4
 
 
+def rolling_shaft_points(body, seen_at, n, *, seed):
+    """Triangulated points (0.02 mm noise) of a shaft rolling +-30 degrees at 0.5 Hz while drifting, with an 8 Hz
+    tremor; ``seen_at(i)`` lists frame i's dots. Returns points (k, 3), their frames and their true dots."""
+    t = np.arange(n) / FPS
+    roll = np.radians(30) * np.sin(2 * np.pi * 0.5 * t)
+    rng = np.random.default_rng(seed)
+    xyz, frame, truth_index = [], [], []
+    for i in range(n):
+        seen = seen_at(i)
+        pose = np.eye(4)
+        pose[:3, :3] = (Rotation.from_rotvec([0.3, 0.2, 0.1]) * Rotation.from_rotvec([roll[i], 0.0, 0.0])).as_matrix()
+        pose[:3, 3] = WORKING_POINT + [0.5 * t[i], 0.2 * np.sin(t[i]), 0.0] + 0.05 * np.sin(2 * np.pi * 8 * t[i])
+        xyz.append(apply(pose, body[seen]) + rng.normal(0, 0.02, (len(seen), 3)))
+        frame += [i] * len(seen)
+        truth_index += seen
+    return np.concatenate(xyz), np.array(frame), truth_index
+
+
 def test_a_chain_of_pairs_is_modelled():
     # Four dots round a shaft rolling +-30 degrees, seen in pairs that hand over: dots 2 and 3, then 1 and 2, then 0
     # and 1, three together for a few frames at each handover (as a rendered session with a second instrument).
@@ -238,19 +257,9 @@ def test_a_chain_of_pairs_is_modelled():
     angle = np.radians([90.0, 200.0, 320.0, 60.0])
     body = np.stack([np.array([3.6, 1.8, 5.4, 7.2]), 0.6 * np.cos(angle), 0.6 * np.sin(angle)], 1)
     n = 90
-    t = np.arange(n) / FPS
-    roll = np.radians(30) * np.sin(2 * np.pi * 0.5 * t)
-    rng = np.random.default_rng(1)
-    xyz, frame, truth_index = [], [], []
-    for i in range(n):
-        seen = [2, 3] if i < 43 else [1, 2, 3] if i < 50 else [1, 2] if i < 63 else [0, 1, 2] if i < 72 else [0, 1]
-        pose = np.eye(4)
-        pose[:3, :3] = (Rotation.from_rotvec([0.3, 0.2, 0.1]) * Rotation.from_rotvec([roll[i], 0.0, 0.0])).as_matrix()
-        pose[:3, 3] = WORKING_POINT + [0.5 * t[i], 0.2 * np.sin(t[i]), 0.0] + 0.05 * np.sin(2 * np.pi * 8 * t[i])
-        xyz.append(apply(pose, body[seen]) + rng.normal(0, 0.02, (len(seen), 3)))
-        frame += [i] * len(seen)
-        truth_index += seen
-    xyz, frame = np.concatenate(xyz), np.array(frame)
+    xyz, frame, truth_index = rolling_shaft_points(
+        body, lambda i: [2, 3] if i < 43 else [1, 2, 3] if i < 50 else [1, 2] if i < 63 else [0, 1, 2] if i < 72
+        else [0, 1], n, seed=1)
     model = tool.learn_tool_model(xyz, frame, n, marker_count=4)
     track = tool.track_tool(model, xyz, frame, n)
     assert model.shape == (4, 3)
@@ -269,19 +278,8 @@ def test_a_marker_seen_twice_beside_three_then_beside_one_is_modelled():
     angle = np.radians([90.0, 200.0, 320.0, 60.0, 150.0])
     body = np.stack([np.array([0.0, 1.8, 3.6, 5.4, 7.2]), 0.6 * np.cos(angle), 0.6 * np.sin(angle)], 1)
     n = 90
-    t = np.arange(n) / FPS
-    roll = np.radians(30) * np.sin(2 * np.pi * 0.5 * t)
-    rng = np.random.default_rng(2)
-    xyz, frame, truth_index = [], [], []
-    for i in range(n):
-        seen = [0, 1, 2, 3] if i < 38 else [0, 1, 2, 4] if i < 40 else [1, 4]
-        pose = np.eye(4)
-        pose[:3, :3] = (Rotation.from_rotvec([0.3, 0.2, 0.1]) * Rotation.from_rotvec([roll[i], 0.0, 0.0])).as_matrix()
-        pose[:3, 3] = WORKING_POINT + [0.5 * t[i], 0.2 * np.sin(t[i]), 0.0] + 0.05 * np.sin(2 * np.pi * 8 * t[i])
-        xyz.append(apply(pose, body[seen]) + rng.normal(0, 0.02, (len(seen), 3)))
-        frame += [i] * len(seen)
-        truth_index += seen
-    xyz, frame = np.concatenate(xyz), np.array(frame)
+    xyz, frame, truth_index = rolling_shaft_points(
+        body, lambda i: [0, 1, 2, 3] if i < 38 else [0, 1, 2, 4] if i < 40 else [1, 4], n, seed=2)
     model = tool.learn_tool_model(xyz, frame, n, marker_count=5)
     track = tool.track_tool(model, xyz, frame, n)
     assert model.shape == (5, 3)
@@ -389,8 +387,8 @@ def _band_rms_per_axis(xyz, n=250):
 @pytest.mark.xfail(strict=True, reason=(
     "issue 6 target 0.01 mm is below the physics bound: 0.1 px centre noise -> 0.14 px disparity -> ~0.074 mm depth "
     "per marker at 185 mm, /sqrt(5) markers, *sqrt(8/15) band -> ~0.024 mm (more when markers hide). Measured "
-    "stabilised [0.0040 0.0042 0.0262] mm per axis, z being the depth noise (without compensation [0.0185 0.0051 "
-    "0.0263])"))
+    "stabilised [0.0039 0.0042 0.0263] mm per axis, z being the depth noise (without compensation [0.0185 0.0051 "
+    "0.0261])"))
 def test_noise_floor_motionless_instrument(moving):
     data = tool_scene(moving=False)
     T = moving["motion"]["T_to_first"]  # same microscope motion and background
@@ -425,9 +423,9 @@ def test_write_trajectory(tmp_path, moving):
     assert attrs["fps"] == FPS and attrs["session"] == "s"
 
 
-def shaft_scene(rig, *, n=240, seed=0):
-    """Five dots round a thin shaft (nearly on a line), three of them seen at a time, the set changing every
-    half second; the instrument rolls slowly by +-40 degrees. The warm start's roll is
+def shaft_scene(rig, *, n=240, seed=0, subsets=((0, 1, 2), (1, 2, 3), (2, 3, 4), (0, 1, 3), (1, 3, 4)), every=15):
+    """Five dots round a thin shaft (nearly on a line), the ``subsets`` of them seen in turn, each for ``every``
+    frames; the instrument rolls slowly by +-40 degrees. The warm start's roll is
     off by 8 degrees RMS, independently each frame, as a fit in 3D gives it."""
     rng = np.random.default_rng(seed)
     angle = np.pi / 2 + np.linspace(-1.9, 1.9, 5)
@@ -439,8 +437,7 @@ def shaft_scene(rig, *, n=240, seed=0):
     poses = np.tile(np.eye(4), (n, 1, 1))
     poses[:, :3, :3] = rotation.as_matrix()
     poses[:, :3, 3] = WORKING_POINT + [0.0, -2.0, -3.0] + np.outer(np.sin(2 * np.pi * 8.0 * t), [0.01, 0.0, 0.0])
-    subsets = [[0, 1, 2], [1, 2, 3], [2, 3, 4], [0, 1, 3], [1, 3, 4]]
-    seen = [subsets[(i // 15) % len(subsets)] for i in range(n)]
+    seen = [list(subsets[(i // every) % len(subsets)]) for i in range(n)]
     frame = np.concatenate([np.full(len(s), i) for i, s in enumerate(seen)])
     marker = np.concatenate(seen)
     points = np.einsum("kij,kj->ki", poses[frame, :3, :3], body[marker]) + poses[frame, :3, 3]
@@ -462,6 +459,37 @@ def test_roll_is_not_held_to_the_warm_start(moving):
     error = _band_rms_per_axis(refined[:, :3, 3] - poses[:, :3, 3], n=len(poses))
     print(f"\ncentroid of dots nearly on the shaft's line, 4-12 Hz band RMS error per axis {np.round(error, 4)} mm")
     assert (error[:2] <= 0.0035).all()
+
+
+PAIRS_BETWEEN = ((0, 1, 2), (1, 3), (2, 3, 4), (0, 4), (0, 1, 3), (2, 4), (1, 3, 4), (0, 2))
+
+
+def test_a_pair_takes_its_roll_from_the_frames_around(moving):
+    # Two dots cannot give the roll about their axis; held to its warm start (8 degrees off, independently each
+    # frame) it swings the whole set's centroid, which lies off the pair's line, every frame.
+    body, poses, warm, px_left, px_right, frame, marker = shaft_scene(moving["rig"], subsets=PAIRS_BETWEEN, every=5)
+    errors = {}
+    for smoothness in (None, 0.3):
+        refined = tool.refine_poses(body, warm, moving["rig"], px_left, px_right, frame, marker,
+                                    turn_smoothness_deg=smoothness)
+        assert np.isfinite(refined).all()
+        errors[smoothness] = _band_rms_per_axis(refined[:, :3, 3] - poses[:, :3, 3], n=len(poses))
+    print(f"\nthree dots and pairs in turn, centroid 4-12 Hz band RMS error per axis: each frame's own rotation "
+          f"{np.round(errors[None], 4)} mm, turning chain {np.round(errors[0.3], 4)} mm")
+    assert (errors[0.3][:2] <= 0.0035).all()
+    assert (errors[0.3][:2] <= 0.5 * errors[None][:2]).all()
+
+
+def test_inverse_diagonal_blocks_match_the_dense_inverse():
+    rng = np.random.default_rng(2)
+    n, block = 40, 3
+    band = sparse.random(n * block, n * block, density=0.2, random_state=3, format="csr")
+    rows, cols = band.nonzero()
+    band = sparse.csr_matrix((band.data * (np.abs(rows - cols) <= 7), (rows, cols)), shape=band.shape)
+    matrix = band @ band.T + sparse.diags(rng.uniform(0.5, 2.0, n * block))
+    dense = np.linalg.inv(matrix.toarray())
+    expected = np.stack([dense[i:i + block, i:i + block] for i in range(0, n * block, block)])
+    assert np.allclose(tool._inverse_diagonal_blocks(matrix.tocsr(), block), expected, rtol=1e-9, atol=1e-12)
 
 
 def test_model_and_poses_fitted_together(moving):

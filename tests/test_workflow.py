@@ -432,11 +432,11 @@ def test_demo_sessions_report_their_noise_floor(demo_run):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "the tool markers' depth noise: measured +73 % and +178 % on this 90-frame demo (+90 % and +328 % on the "
-    "300-frame one: 0.0186 against 0.0098 mm, 0.0334 against 0.0078 mm), the error being ~0.015-0.023 mm in z "
-    "and 0.002 mm across, against a robot's true band RMS of ~0.01 mm, except S02_robot's frames posed from two "
-    "dots (0.014-0.017 mm across); the sessions' own noise floors say so for the depth (0.015 and 0.020 mm here, "
-    "0.014 and 0.019 mm at 300 frames; test_motion_e2e: a motionless instrument reads 0.016 mm z)"))
+    "the tool markers' depth noise: measured +71 % and +166 % on this 90-frame demo (+90 % and +153 % on the "
+    "300-frame one: 0.0187 against 0.0099 mm, 0.0199 against 0.0079 mm), the error being 0.013-0.018 mm in z "
+    "and 0.0015-0.0022 mm across, against a robot's true band RMS of ~0.01 mm; the sessions' own noise floors say "
+    "so (0.016 and 0.020 mm here, 0.0145 and 0.019 mm at 300 frames; test_motion_e2e: a motionless instrument "
+    "reads 0.016 mm z)"))
 def test_demo_robot_band_rms_within_20_percent_of_the_truth(demo_run):
     errors = _band_rms_errors(demo_run, "robot")
     print(f"\nrobot band RMS, measured against true: {errors}")

@@ -32,11 +32,11 @@ a blob centre several times less precise than one facing the camera), and
 each observation by its marker's jitter over the frames around it (while it
 is turned away). The pixels alone give every direction of a pose but the
 roll about a pair's axis; the rotation, poorly given by dots nearly on one
-line (a pair's tilt by two depths only), also draws on the frames around,
-each by what it knows of it, through a turn changing linearly in time (the
-instrument turns smoothly; its tremor is in the position), while the
-position stays each frame's own: the whole set's centroid lies off the
-shaft's line and swings with the rotation.
+line (a pair's tilt by two depths only), is solved for all frames together
+with a penalty on the change of the turning rate (the instrument turns
+smoothly; its tremor is in the position), so such a frame takes it from the
+frames around, while the position stays each frame's own: the whole set's
+centroid lies off the shaft's line and swings with the rotation.
 Markers never seen with the seed frame's are added where unmatched points of
 frames posed from three markers (else two) gather in the model's
 coordinates, failing that along a linked track that no marker matches (a
@@ -58,7 +58,9 @@ import warnings
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+from scipy import linalg, sparse
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -255,58 +257,74 @@ def _local_scale(residual, marker, frame_of, pixel_sigma_px, *, window=10, prior
     return scale
 
 
-def _neighbour_trend(rotation, frames, information, window_frames, *, rate_prior):
-    """Each frame's rotation as its neighbours' local trend gives it, and the information they carry about it.
+def _turn_chain(frames, strength, max_step):
+    """Second differences of the frames' rotations in time, as a sparse (3 m, 6 n) operator on their pose updates.
 
-    Each neighbour's rotation, taken as a small turn from the frame's own, is
-    fitted by a turn that changes linearly in time (steady turning cancels),
-    weighed by the neighbour's own (3, 3) rotation ``information`` and a
-    Gaussian in its distance in time (``window_frames`` sigma, up to three
-    sigma). The frame itself is left out.
-
-    Parameters
-    ----------
-    rotation : Rotation
-        (n,) each frame's estimate.
-    frames : (n,) int ndarray
-        Frame indices, increasing.
-    information : (n, 3, 3) ndarray
-        Information of each estimate (any consistent units).
-    window_frames : float
-    rate_prior : float
-        Information, in the units of ``information`` per frame squared, held
-        on the turning rate (it is undetermined where neighbours lie on one
-        side only).
+    ``frames`` (n,) are the posed frames' indices, increasing. Each triple of
+    consecutive posed frames ``a < b < c``, no step longer than ``max_step``
+    frames, gives one row block: the change of the turning rate,
+    ``((r_c - r_b) / d2 - (r_b - r_a) / d1) / ((d1 + d2) / 2)``, times
+    ``strength``; ``r`` are the rotation-vector parts (columns 0-2 of each
+    frame's six) of left perturbations.
 
     Returns
     -------
-    reference : Rotation
-        (n,) the trend at each frame (the frame's own rotation where no neighbour counts).
-    precision : (n, 3, 3) ndarray
-        Information of the trend about it, units of ``information``.
+    operator : (3 m, 6 n) scipy.sparse.csr_matrix
+    triples : (m, 3) int ndarray
+        Positions (into ``frames``) of each triple.
+    weights : (m, 3) ndarray
+        Each triple's coefficients (without the unit blocks).
     """
-    result = rotation.as_quat()
-    precision = np.zeros((len(frames), 3, 3))
-    reach = int(np.ceil(3 * window_frames))
-    for f, at in enumerate(frames):
-        lo, hi = np.searchsorted(frames, [at - reach, at + reach + 1])
-        near = np.arange(lo, hi)
-        near = near[near != f]
-        if len(near) == 0:
-            continue
-        lag = (frames[near] - at).astype(float)
-        w = np.exp(-0.5 * (lag / window_frames) ** 2)[:, None, None] * information[near]
-        turn = (rotation[near] * rotation[f].inv()).as_rotvec()
-        normal = np.zeros((6, 6))
-        normal[:3, :3] = w.sum(0)
-        normal[:3, 3:] = normal[3:, :3] = np.einsum("g,gij->ij", lag, w)
-        normal[3:, 3:] = np.einsum("g,gij->ij", lag ** 2, w) + rate_prior * np.eye(3)
-        rhs = np.concatenate([np.einsum("gij,gj->i", w, turn), np.einsum("g,gij,gj->i", lag, w, turn)])
-        regular = normal + 1e-12 * np.trace(normal) * np.eye(6)
-        offset = np.linalg.solve(regular, rhs)[:3]
-        precision[f] = normal[:3, :3] - normal[:3, 3:] @ np.linalg.solve(regular[3:, 3:], normal[3:, :3])
-        result[f] = (Rotation.from_rotvec(offset) * rotation[f]).as_quat()
-    return Rotation.from_quat(result), precision
+    step = np.diff(frames).astype(float)
+    middle = np.flatnonzero((step[:-1] <= max_step) & (step[1:] <= max_step)) + 1
+    triples = np.column_stack([middle - 1, middle, middle + 1]).astype(int)
+    d1, d2 = step[middle - 1], step[middle]
+    weights = strength * np.column_stack([1 / d1, -1 / d1 - 1 / d2, 1 / d2]) / ((d1 + d2) / 2)[:, None]
+    rows = (3 * np.arange(len(triples))[:, None, None] + np.arange(3)[None, None, :]).repeat(3, axis=1)
+    cols = 6 * triples[:, :, None] + np.arange(3)[None, None, :]
+    values = np.broadcast_to(weights[:, :, None], rows.shape)
+    operator = sparse.csr_matrix((values.ravel(), (rows.ravel(), cols.ravel())),
+                                 shape=(3 * len(triples), 6 * len(frames)))
+    return operator, triples, weights
+
+
+def _turn_changes(rotation, triples, weights):
+    """(m, 3) the rotations' weighted changes of turning rate (see :func:`_turn_chain`), exact, rad."""
+    before = (rotation[triples[:, 1]] * rotation[triples[:, 0]].inv()).as_rotvec()
+    after = (rotation[triples[:, 2]] * rotation[triples[:, 1]].inv()).as_rotvec()
+    return weights[:, 2:3] * after - weights[:, 0:1] * before
+
+
+def _inverse_diagonal_blocks(matrix, block):
+    """Diagonal (block, block) blocks of the inverse of a banded symmetric positive-definite sparse matrix.
+
+    scipy has no selected inversion: the banded Cholesky factor, then the
+    Takahashi recursion over the band only (``O(n p^2)`` for half-bandwidth
+    ``p``, where the dense inverse is ``O(n^3)``).
+    """
+    entries = sparse.coo_matrix(matrix)
+    entries.sum_duplicates()
+    p = max(int(np.max(entries.col - entries.row, initial=0)), block - 1)
+    n = matrix.shape[0]
+    band = np.zeros((p + 1, n))
+    upper = entries.col >= entries.row
+    band[p + entries.row[upper] - entries.col[upper], entries.col[upper]] = entries.data[upper]
+    factor = linalg.cholesky_banded(band)
+    inverse = np.zeros((n, p + 1))  # inverse[i, d] = Z[i, i + d]
+    for i in range(n - 1, -1, -1):
+        k = np.arange(i + 1, min(i + p, n - 1) + 1)
+        u = factor[p + i - k, k]
+        a, b = np.meshgrid(k, k, indexing="ij")
+        near = inverse[np.minimum(a, b), np.abs(a - b)]
+        off = -(near @ u) / factor[p, i]
+        inverse[i, 1:len(k) + 1] = off
+        inverse[i, 0] = 1 / factor[p, i] ** 2 - (u @ off) / factor[p, i]
+    blocks = np.zeros((n // block, block, block))
+    for r in range(block):
+        for c in range(block):
+            lo, hi = min(r, c), max(r, c)
+            blocks[:, r, c] = inverse[np.arange(lo, n, block), hi - lo]
+    return blocks
 
 
 def _linearise(predict, x, observed, huber_px, whitening=None, step=1e-6):
@@ -367,7 +385,7 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
                  tool_px_right: np.ndarray, tool_frame: np.ndarray, marker_index: np.ndarray, *, iterations: int = 5,
                  pixel_sigma_px: float = 0.2, huber_px: float = 0.6, rotation_prior_deg: float = 2.0,
                  free_rotation_prior_deg: float = 30.0, local_weights: bool = True,
-                 roll_window_frames: float | None = 6.0, roll_change_deg: float = 0.5, roll_rate_deg: float = 3.0,
+                 turn_smoothness_deg: float | None = 0.3, turn_max_step: int = 3,
                  marker_weights: bool = True, return_covariance: bool = False
                  ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Poses re-fitted to the matched markers' pixels in both cameras (Gauss-Newton, all frames at once).
@@ -378,12 +396,13 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
     scatter (a dot seen obliquely has a blob centre several times noisier
     than one facing the camera) and the poses re-fitted: the centroid's
     depth, the least certain direction, then comes mostly from the precise
-    markers. With ``roll_window_frames`` a last pass holds each frame's
-    rotation near its neighbours' local trend (a turn linear in time, each
-    neighbour weighed by the information its pixels give on each direction of
-    its rotation, discounted with time; see :func:`_neighbour_trend`);
-    translations stay free per frame, so the tremor band of the position is
-    not filtered.
+    markers. With ``turn_smoothness_deg`` that fit is one for all frames
+    together, the change of the instrument's turning rate from frame to
+    frame penalised (a smoothing spline on the rotations, see
+    :func:`_turn_chain`): a frame whose dots hardly give its rotation (dots
+    nearly on one line; a pair, not at all about its axis) takes it from the
+    frames around, the others mostly from their own pixels. Translations stay
+    free per frame, so the tremor band of the position is not filtered.
 
     Parameters
     ----------
@@ -406,7 +425,8 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
         ``pixel_sigma_px``-equivalent pixels once markers are weighed).
     rotation_prior_deg : float
         Scale of the change of a two-marker frame's roll about the pair's axis
-        (which its pixels cannot give) from its warm start.
+        (which its pixels cannot give) from its warm start, where no
+        neighbours give it (outside the turning chain, or a two-marker model).
     free_rotation_prior_deg : float
         Scale of every other rotation change from the warm start, loose (a
         few times the 5-15 degrees by which a warm start fitted in 3D has its
@@ -415,15 +435,13 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
         With ``marker_weights``: weigh each observation also by its marker's
         jitter over the ``window`` observations around it (see
         :func:`_local_scale`).
-    roll_window_frames : float or None
-        Time scale (Gaussian sigma, frames) over which neighbouring frames
-        inform a frame's rotation; None: each frame's rotation is its own.
-    roll_change_deg : float
-        Rotation by which the instrument's turning may leave a frame off its
-        neighbours' trend, added to the trend's own uncertainty.
-    roll_rate_deg : float
-        Scale of the trend's turning rate, degrees per frame (a loose prior: it
-        is undetermined where the neighbours lie on one side only).
+    turn_smoothness_deg : float or None
+        Scale of the change of the turning rate between consecutive frames,
+        degrees per frame squared (at 30 fps, 0.3 is a roll swinging by 7
+        degrees at 1 Hz, or by 0.1 degree at 8 Hz);
+        None, or a model of two markers: each frame's rotation is its own.
+    turn_max_step : int
+        Longest step between posed frames that the chain spans, frames.
     marker_weights : bool
         Weigh each marker by the covariance of its residuals (both cameras
         together) over the session, from a first pass.
@@ -450,8 +468,8 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
     body = model[marker]
     observed = np.hstack([tool_px_left[use], tool_px_right[use]])
     rotation0, translation0 = Rotation.from_matrix(pose[frames, :3, :3]), pose[frames, :3, 3]
-    prior = np.zeros((len(frames), 6, 6))
-    prior[:, :3, :3] = (pixel_sigma_px / np.radians(free_rotation_prior_deg)) ** 2 * np.eye(3)
+    free = np.zeros((len(frames), 6, 6))
+    free[:, :3, :3] = (pixel_sigma_px / np.radians(free_rotation_prior_deg)) ** 2 * np.eye(3)
     # Only a pair leaves a direction to the prior, the roll about its axis: pixels give every other one.
     # Markers are matched one to one, so a frame's point count is its marker count.
     count = np.bincount(frame, minlength=len(frames))
@@ -462,66 +480,79 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
     pair_axis[pair] = body[ends[:, 1]] - body[ends[:, 0]]
     pair_axis[pair] /= np.linalg.norm(pair_axis[pair], axis=1, keepdims=True)
     pair_strength = (pixel_sigma_px / np.radians(rotation_prior_deg)) ** 2
-    prior[:, :3, :3] += pair_strength * np.einsum("fi,fj->fij", *2 * [rotation0.apply(pair_axis)])
+    prior = free + pair_strength * np.pad(np.einsum("fi,fj->fij", *2 * [rotation0.apply(pair_axis)]),
+                                          ((0, 0), (0, 3), (0, 3)))
 
     def predict(state):
         rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
         return _project_pair(rig, rotation[frame].apply(body) + translation0[frame] + state[frame, 3:])
 
-    def solve(whitening, prior, target):
+    def solve(whitening, prior, chain=None):
         state = np.zeros((len(frames), 6))
         for _ in range(iterations):
-            # By hand rather than least_squares per frame (too slow on long videos): one batched 6x6 solve per frame.
+            # By hand rather than least_squares (too slow on long videos): the normal equations are 6x6 blocks per
+            # frame, coupled only through the chain's band.
             hessian, gradient = _huber_system(predict, state, observed, frame, len(frames), huber_px, whitening)
-            gradient -= np.einsum("fij,fj->fi", prior, state) - target
-            state = state + np.linalg.solve(hessian + prior + 1e-9 * np.eye(6), gradient[..., None])[..., 0]
-        return state, hessian
+            gradient -= np.einsum("fij,fj->fi", prior, state)
+            normal = hessian + prior + 1e-9 * np.eye(6)
+            if chain is None:
+                state = state + np.linalg.solve(normal, gradient[..., None])[..., 0]
+                continue
+            operator, triples, weights = chain
+            rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
+            gradient = gradient.ravel() - operator.T @ _turn_changes(rotation, triples, weights).ravel()
+            state = state + spsolve((sparse.block_diag(normal, format="csr") + operator.T @ operator).tocsc(),
+                                    gradient).reshape(-1, 6)
+        return state
 
-    no_target = np.zeros((len(frames), 6))
-    state, hessian = solve(np.tile(np.eye(4), (len(body), 1, 1)), prior, no_target)
     whitening = np.tile(np.eye(4), (len(body), 1, 1))
+    state = solve(whitening, prior)
+    chain = None
+    if turn_smoothness_deg and len(model) >= 3:
+        chain = _turn_chain(frames, pixel_sigma_px / np.radians(turn_smoothness_deg), turn_max_step)
+        # A pair in the chain takes its roll from the frames around; elsewhere it keeps leaning on its warm start.
+        in_chain = np.zeros(len(frames), dtype=bool)
+        in_chain[chain[1].ravel()] = True
+        prior = np.where(in_chain[:, None, None], free, prior)
     if marker_weights:
         residual = observed - predict(state)
         scale = np.ones_like(residual)
         if local_weights:
             scale = _local_scale(residual, marker, frames[frame], pixel_sigma_px)
         whitening = _marker_whitening(scale * residual, marker, len(model), pixel_sigma_px)[marker] * scale[:, None, :]
-        state, hessian = solve(whitening, prior, no_target)
-    if roll_window_frames and len(model) >= 3:
-        # The instrument turns smoothly (its tremor is in the position): each frame's rotation, poorly given where few
-        # dots lie nearly on one line (by a pair not at all about its axis), also comes from the frames around, with
-        # what they know of it; the position stays each frame's own.
-        rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
-        translation0 = translation0 + state[:, 3:]
-        information = np.linalg.inv(np.linalg.inv(hessian + 1e-9 * np.eye(6))[:, :3, :3])
-        # Solver units are information times pixel_sigma_px ** 2.
-        rate_prior = (pixel_sigma_px / np.radians(roll_rate_deg)) ** 2
-        reference, precision = _neighbour_trend(rotation, frames, information, roll_window_frames,
-                                                rate_prior=rate_prior)
-        # The trend is as uncertain as its information says, and the instrument's turning may leave the frame
-        # roll_change_deg off it: (P^-1 + c I)^-1 = P (I + c P)^-1.
-        change = np.radians(roll_change_deg) ** 2 / pixel_sigma_px ** 2
-        strength = precision @ np.linalg.inv(np.eye(3) + change * precision)
-        rotation0 = reference
-        trend_prior = np.zeros_like(prior)
-        trend_prior[:, :3, :3] = (pixel_sigma_px / np.radians(free_rotation_prior_deg)) ** 2 * np.eye(3)
-        trend_prior[:, :3, :3] += 0.5 * (strength + strength.transpose(0, 2, 1))
-        # A pair's roll about its own axis still leans on its first estimate (the warm start's) as before.
-        own_axis = rotation.apply(pair_axis)
-        own_prior = pair_strength * np.einsum("fi,fj->fij", own_axis, own_axis)
-        trend_prior[:, :3, :3] += own_prior
-        target = np.zeros((len(frames), 6))
-        target[:, :3] = np.einsum("fij,fj->fi", own_prior, (rotation * rotation0.inv()).as_rotvec())
-        prior = trend_prior
-        state, _ = solve(whitening, prior, target)
+    if marker_weights or chain is not None:
+        state = solve(whitening, prior, chain)
     rotation = Rotation.from_rotvec(state[:, :3]) * rotation0
     pose[frames, :3, :3] = rotation.as_matrix()
     pose[frames, :3, 3] = translation0 + state[:, 3:]
     if not return_covariance:
         return pose
+    if chain is not None:
+        prior = prior + _information_from_chain(predict, state, observed, frame, huber_px, whitening, prior, chain[0])
     covariance[frames] = _pose_covariance(predict, state, rotation0, observed, frame, marker, huber_px, whitening,
                                           prior, pixel_sigma_px, frames[frame])
     return pose, covariance
+
+
+def _information_from_chain(predict, state, observed, frame, huber_px, whitening, prior, operator):
+    """(n, 6, 6) what the turning chain tells each frame's rotation, as a per-frame prior (rotation block only).
+
+    The chain's frames' rotations are solved together; each frame's marginal
+    rotation information, less what its own pixels and prior give, is what
+    the frames around add. Positions are marginalised first (they enter no
+    other frame).
+    """
+    n = len(state)
+    hessian, _ = _huber_system(predict, state, observed, frame, n, huber_px, whitening)
+    normal = hessian + prior + 1e-9 * np.eye(6)
+    own = normal[:, :3, :3] - normal[:, :3, 3:] @ np.linalg.solve(normal[:, 3:, 3:], normal[:, 3:, :3])
+    rotation_columns = (6 * np.arange(n)[:, None] + np.arange(3)).ravel()
+    coupled = operator[:, rotation_columns]
+    marginal = _inverse_diagonal_blocks(sparse.block_diag(own, format="csr") + coupled.T @ coupled, 3)
+    added = np.linalg.inv(marginal) - own
+    information = np.zeros((n, 6, 6))
+    information[:, :3, :3] = 0.5 * (added + added.transpose(0, 2, 1))
+    return information
 
 
 def _pose_covariance(predict, state, rotation0, observed, frame, marker, huber_px, whitening, prior, pixel_sigma_px,
@@ -544,9 +575,10 @@ def _pose_covariance(predict, state, rotation0, observed, frame, marker, huber_p
     whitened units, each observation's local weight included; pooled in
     pixels instead, the depth noise of moving rendered sessions came out
     1.1-1.5 times too large (a dot turning away is noisier while it is
-    turned). Each block is the frame's own: the rotation prior towards the
-    neighbours' trend enters as information, but the correlation it leaves
-    between neighbouring frames' errors is ignored.
+    turned). Each block is the frame's own: what the turning chain adds to a
+    frame's rotation enters as a prior (see :func:`_information_from_chain`),
+    but the correlation it leaves between neighbouring frames' errors is
+    ignored.
     """
     n = len(state)
     residual, jacobian, weight = _linearise(predict, state, observed, huber_px, whitening)
