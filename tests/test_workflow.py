@@ -14,8 +14,11 @@ from pathlib import Path
 from typing import NamedTuple
 
 import h5py
+import numpy as np
 import pytest
 import yaml
+
+from tremor import io, rigid, spectrum
 
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = [sys.executable, "-m", "snakemake"]
@@ -429,6 +432,20 @@ def test_demo_sessions_report_their_noise_floor(demo_run):
         print(f"\n{row['session']}: band RMS {band:.4f} mm, noise floor {floor:.4f} mm, true {row['true_band_rms_mm']}")
         assert 0 < floor < 2 * band, row["session"]
 
+
+
+@pytest.mark.slow
+def test_demo_noise_floor_is_what_the_measurement_error_reads(demo_run):
+    """The floor, predicted from the trajectory's own covariance, against the band RMS of its actual error."""
+    for row in _demo_table(demo_run):
+        trajectory, _ = io.read_h5(demo_run / "results" / row["session"] / "trajectory.h5")
+        truth, _ = io.read_h5(demo_run / "experiments" / "demo" / f"{row['session']}.truth.h5")
+        xyz, true = trajectory["xyz"], truth["tool_centroid"]
+        tracked = np.isfinite(xyz).all(1)
+        error = rigid.apply(rigid.fit_rigid(xyz[tracked], true[tracked]), xyz) - true
+        ratio = float(row["noise_floor_mm"]) / spectrum.tremor_spectrum(error, float(row["fps"])).band_rms_mm
+        print(f"\n{row['session']}: noise floor / band RMS of the error against truth {ratio:.2f}")
+        assert 0.75 <= ratio <= 1.33, row["session"]
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
