@@ -197,44 +197,14 @@ def test_a_nearly_symmetric_start_does_not_swap_the_markers():
     assert (track["n_markers_used"] >= 2).all()
 
 
-def test_a_marker_seen_only_beside_a_pair_is_modelled():
-    # Four dots round a shaft rolling +-50 degrees: the first three seen for a second, then only dots 1 and 2, then
-    # the fourth joins them and the last second shows only dots 2 and 3. Frames posed from the pair carry the roll
-    # extrapolated from the triples (here off by tens of degrees), so the fourth dot's points scattered in the model's
-    # coordinates, never gathered, and it was not modelled: the last 30 frames were lost (model of 3, tracked 0.667).
-    # Its linked track names it a marker. Its roll about the shaft stays unobservable (never seen with dot 0): it is
-    # modelled where the extrapolated roll puts it (the model 0.25-0.3 mm per marker off the truth after alignment).
-    angle = np.radians([90.0, 200.0, 320.0, 60.0])
-    body = np.stack([np.array([0.0, 1.8, 3.6, 5.4]), 0.6 * np.cos(angle), 0.6 * np.sin(angle)], 1)
-    n = 90
+def assert_every_marker_tracked(angle_deg, along_mm, seen_at, *, seed, n=90, roll_deg=30.0, roll_hz=0.5):
+    """Dots round a shaft (0.6 mm radius) rolling +-``roll_deg`` at ``roll_hz`` while drifting, with an 8 Hz tremor;
+    ``seen_at(i)`` lists frame i's dots, triangulated with 0.02 mm noise. Every dot must be modelled, and every
+    point matched to its own dot's row in every frame."""
+    angle = np.radians(angle_deg)
+    body = np.stack([np.asarray(along_mm, float), 0.6 * np.cos(angle), 0.6 * np.sin(angle)], 1)
     t = np.arange(n) / FPS
-    roll = np.radians(50) * np.sin(2 * np.pi * 0.6 * t)
-    rng = np.random.default_rng(0)
-    xyz, frame, truth_index = [], [], []
-    for i in range(n):
-        seen = [0, 1, 2] if i < 30 else [1, 2] if i < 50 else [1, 2, 3] if i < 60 else [2, 3]
-        pose = np.eye(4)
-        pose[:3, :3] = (Rotation.from_rotvec([0.3, 0.2, 0.1]) * Rotation.from_rotvec([roll[i], 0.0, 0.0])).as_matrix()
-        pose[:3, 3] = WORKING_POINT + [0.5 * t[i], 0.2 * np.sin(t[i]), 0.0] + 0.05 * np.sin(2 * np.pi * 8 * t[i])
-        xyz.append(apply(pose, body[seen]) + rng.normal(0, 0.02, (len(seen), 3)))
-        frame += [i] * len(seen)
-        truth_index += seen
-    xyz, frame = np.concatenate(xyz), np.array(frame)
-    model = tool.learn_tool_model(xyz, frame, n, marker_count=4)
-    track = tool.track_tool(model, xyz, frame, n)
-    assert model.shape == (4, 3)
-    assert (track["n_markers_used"] >= 2).all()
-    # Every point matched, one fixed labelling from true dots to model rows.
-    index = track["marker_index"]
-    assert (index >= 0).all()
-    assert len({(true, row) for true, row in zip(truth_index, index)}) == 4
-
-
-def rolling_shaft_points(body, seen_at, n, *, seed):
-    """Triangulated points (0.02 mm noise) of a shaft rolling +-30 degrees at 0.5 Hz while drifting, with an 8 Hz
-    tremor; ``seen_at(i)`` lists frame i's dots. Returns points (k, 3), their frames and their true dots."""
-    t = np.arange(n) / FPS
-    roll = np.radians(30) * np.sin(2 * np.pi * 0.5 * t)
+    roll = np.radians(roll_deg) * np.sin(2 * np.pi * roll_hz * t)
     rng = np.random.default_rng(seed)
     xyz, frame, truth_index = [], [], []
     for i in range(n):
@@ -245,7 +215,26 @@ def rolling_shaft_points(body, seen_at, n, *, seed):
         xyz.append(apply(pose, body[seen]) + rng.normal(0, 0.02, (len(seen), 3)))
         frame += [i] * len(seen)
         truth_index += seen
-    return np.concatenate(xyz), np.array(frame), truth_index
+    xyz, frame = np.concatenate(xyz), np.array(frame)
+    model = tool.learn_tool_model(xyz, frame, n, marker_count=len(body))
+    track = tool.track_tool(model, xyz, frame, n)
+    assert model.shape == body.shape
+    assert (track["n_markers_used"] >= 2).all()
+    assert (track["marker_index"] >= 0).all()
+    assert len(set(zip(truth_index, track["marker_index"]))) == len(body)
+
+
+def test_a_marker_seen_only_beside_a_pair_is_modelled():
+    # Four dots round a shaft rolling +-50 degrees: the first three seen for a second, then only dots 1 and 2, then
+    # the fourth joins them and the last second shows only dots 2 and 3. Frames posed from the pair carry the roll
+    # extrapolated from the triples (here off by tens of degrees), so the fourth dot's points scattered in the model's
+    # coordinates, never gathered, and it was not modelled: the last 30 frames were lost (model of 3, tracked 0.667).
+    # Its linked track names it a marker. Its roll about the shaft stays unobservable (never seen with dot 0): it is
+    # modelled where the extrapolated roll puts it (the model 0.25-0.3 mm per marker off the truth after alignment).
+    assert_every_marker_tracked(
+        [90.0, 200.0, 320.0, 60.0], [0.0, 1.8, 3.6, 5.4],
+        lambda i: [0, 1, 2] if i < 30 else [1, 2] if i < 50 else [1, 2, 3] if i < 60 else [2, 3], seed=0,
+        roll_deg=50.0, roll_hz=0.6)
 
 
 def test_a_chain_of_pairs_is_modelled():
@@ -254,19 +243,10 @@ def test_a_chain_of_pairs_is_modelled():
     # Dot 1 shares 29 frames with dot 2, short of the 30 that group two tracks, and stands beside the posed pair in
     # only the 7 frames of the first handover, short of a gathering's 8: the pair alone was modelled and the
     # instrument lost from the frame dot 3 left on (model of 2, tracked 0.56).
-    angle = np.radians([90.0, 200.0, 320.0, 60.0])
-    body = np.stack([np.array([3.6, 1.8, 5.4, 7.2]), 0.6 * np.cos(angle), 0.6 * np.sin(angle)], 1)
-    n = 90
-    xyz, frame, truth_index = rolling_shaft_points(
-        body, lambda i: [2, 3] if i < 43 else [1, 2, 3] if i < 50 else [1, 2] if i < 63 else [0, 1, 2] if i < 72
-        else [0, 1], n, seed=1)
-    model = tool.learn_tool_model(xyz, frame, n, marker_count=4)
-    track = tool.track_tool(model, xyz, frame, n)
-    assert model.shape == (4, 3)
-    assert (track["n_markers_used"] >= 2).all()
-    index = track["marker_index"]
-    assert (index >= 0).all()
-    assert len({(true, row) for true, row in zip(truth_index, index)}) == 4
+    assert_every_marker_tracked(
+        [90.0, 200.0, 320.0, 60.0], [3.6, 1.8, 5.4, 7.2],
+        lambda i: [2, 3] if i < 43 else [1, 2, 3] if i < 50 else [1, 2] if i < 63 else [0, 1, 2] if i < 72 else [0, 1],
+        seed=1)
 
 
 def test_a_marker_seen_twice_beside_three_then_beside_one_is_modelled():
@@ -275,18 +255,9 @@ def test_a_marker_seen_twice_beside_three_then_beside_one_is_modelled():
     # modelled dots in two frames only and beside a posed pair in none: three were needed, it was not modelled and the
     # last 50 frames were lost (model of 4, tracked 0.44). On a rendered session the frames posed from a pair that made
     # up the count placed it 1-2 mm off (the roll carried drifts) and lost as many.
-    angle = np.radians([90.0, 200.0, 320.0, 60.0, 150.0])
-    body = np.stack([np.array([0.0, 1.8, 3.6, 5.4, 7.2]), 0.6 * np.cos(angle), 0.6 * np.sin(angle)], 1)
-    n = 90
-    xyz, frame, truth_index = rolling_shaft_points(
-        body, lambda i: [0, 1, 2, 3] if i < 38 else [0, 1, 2, 4] if i < 40 else [1, 4], n, seed=2)
-    model = tool.learn_tool_model(xyz, frame, n, marker_count=5)
-    track = tool.track_tool(model, xyz, frame, n)
-    assert model.shape == (5, 3)
-    assert (track["n_markers_used"] >= 2).all()
-    index = track["marker_index"]
-    assert (index >= 0).all()
-    assert len({(true, row) for true, row in zip(truth_index, index)}) == 5
+    assert_every_marker_tracked(
+        [90.0, 200.0, 320.0, 60.0, 150.0], [0.0, 1.8, 3.6, 5.4, 7.2],
+        lambda i: [0, 1, 2, 3] if i < 38 else [0, 1, 2, 4] if i < 40 else [1, 4], seed=2)
 
 
 def test_a_marker_passing_where_another_hid_keeps_its_own_track():
