@@ -73,6 +73,7 @@ trajectory:
   method: rigid_model             # rigid_model (whole instrument) or longest_track (the original's)
   gate_mm: 1.0                    # a tool blob must lie within this of its predicted marker
   max_gap: 3                      # gaps up to this many frames are filled (and flagged)
+  turn_smoothness_deg: 0.3        # change of the instrument's turning rate between frames, deg/frame^2 (larger: a faster roll followed, frames of two dots helped less); null: none
 
 spectrum:
   band_hz: [4.0, 12.0]            # tremor band; 4-12 Hz is physiological tremor, clear of 15 Hz Nyquist at 30 fps

@@ -637,6 +637,7 @@ def learn_tool_model(
     grow_cluster_mm: float = 0.3,
     grow_min_frames: int = 8,
     refinements: int = 2,
+    turn_smoothness_deg: float | None = 0.3,
     rig: StereoRig | None = None,
     tool_px_left: np.ndarray | None = None,
     tool_px_right: np.ndarray | None = None,
@@ -682,6 +683,8 @@ def learn_tool_model(
         Passes of tracking, averaging in the model's coordinates and growing;
         while markers are still being added, one more pass after each that
         added one (up to ``marker_count`` more).
+    turn_smoothness_deg : float or None
+        Of the tracking passes' pixel refinement (see :func:`refine_poses`).
     rig : StereoRig, optional
         With ``tool_px_left`` and ``tool_px_right``: poses and marker positions
         are refined on the pixels (see :func:`track_tool`).
@@ -737,7 +740,7 @@ def learn_tool_model(
         passes += 1
         fitted = track_tool(model, tool_xyz, tool_frame, n_frames, T_to_first=T_to_first, gate_mm=gate_mm,
                             max_gap=0, start_frame=seed_frame, link_mm=link_mm, link_skip=max_skip,
-                            link_skip_cost_mm=skip_cost_mm, **pixels)
+                            link_skip_cost_mm=skip_cost_mm, turn_smoothness_deg=turn_smoothness_deg, **pixels)
         model = _model_from_poses(model, tool_xyz, tool_frame, fitted, min_markers=3)
         # A marker added where the instrument's points never come again (placed from a wrongly posed run) would only
         # shift the centroid: dropped, and its place left to be grown anew.
@@ -1113,6 +1116,7 @@ def track_tool(
     tool_px_right: np.ndarray | None = None,
     pixel_sigma_px: float = 0.2,
     rotation_prior_deg: float = 2.0,
+    turn_smoothness_deg: float | None = 0.3,
     marker_weights: bool = True,
     max_labellings: int = 6,
     ambiguous_mm: float = 0.1,
@@ -1153,6 +1157,7 @@ def track_tool(
         the markers' pixels.
     tool_px_left, tool_px_right : (k, 2) ndarray, optional
     pixel_sigma_px, rotation_prior_deg : float
+    turn_smoothness_deg : float or None
     marker_weights : bool
         See :func:`refine_poses`.
     max_labellings : int
@@ -1216,7 +1221,8 @@ def track_tool(
     if pixels is not None:
         pose, pose_covariance = refine_poses(model, pose, rig, *pixels, tool_frame, marker_index,
                                              pixel_sigma_px=pixel_sigma_px, rotation_prior_deg=rotation_prior_deg,
-                                             marker_weights=marker_weights, return_covariance=True)
+                                             turn_smoothness_deg=turn_smoothness_deg, marker_weights=marker_weights,
+                                             return_covariance=True)
     filled = np.zeros(n_frames, dtype=bool)
     if tracked.any() and max_gap > 0:
         world = np.where(tracked[:, None, None], motion @ np.where(tracked[:, None, None], pose, np.eye(4)), np.eye(4))

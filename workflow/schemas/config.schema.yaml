@@ -97,6 +97,7 @@ properties:
       method: {enum: [rigid_model, longest_track]}
       gate_mm: {type: number, exclusiveMinimum: 0}
       max_gap: {type: integer, minimum: 0}
+      turn_smoothness_deg: {type: [number, "null"], exclusiveMinimum: 0}
   spectrum:
     type: object
     additionalProperties: false

@@ -16,11 +16,13 @@ observations = {"rig": rig, "tool_px_left": points["tool_px_left"], "tool_px_rig
 model = tool.learn_tool_model(
     points["tool_xyz"], points["tool_frame"], len(T_to_first),
     marker_count=meta.get("tool", {}).get("marker_count"), T_to_first=T_to_first,
-    annotated=colour.annotated_masks(snakemake.params.color_markers, "tool"), **observations,
+    annotated=colour.annotated_masks(snakemake.params.color_markers, "tool"),
+    turn_smoothness_deg=params["turn_smoothness_deg"], **observations,
 )
 track = tool.track_tool(
     model, points["tool_xyz"], points["tool_frame"], len(T_to_first),
-    T_to_first=T_to_first, gate_mm=params["gate_mm"], max_gap=params["max_gap"], **observations,
+    T_to_first=T_to_first, gate_mm=params["gate_mm"], max_gap=params["max_gap"],
+    turn_smoothness_deg=params["turn_smoothness_deg"], **observations,
 )
 path = tool.trajectory(track, T_to_first, fps, method=params["method"], tool_xyz=points["tool_xyz"], tool_frame=points["tool_frame"])
 tool.write_trajectory(snakemake.output[0], path, session=session, params=params, fps=fps)
