@@ -433,7 +433,6 @@ def test_demo_sessions_report_their_noise_floor(demo_run):
         assert 0 < floor < 2 * band, row["session"]
 
 
-
 @pytest.mark.slow
 def test_demo_noise_floor_is_what_the_measurement_error_reads(demo_run):
     """The floor, predicted from the trajectory's own covariance, against the band RMS of its actual error."""
@@ -446,6 +445,7 @@ def test_demo_noise_floor_is_what_the_measurement_error_reads(demo_run):
         ratio = float(row["noise_floor_mm"]) / spectrum.tremor_spectrum(error, float(row["fps"])).band_rms_mm
         print(f"\n{row['session']}: noise floor / band RMS of the error against truth {ratio:.2f}")
         assert 0.75 <= ratio <= 1.33, row["session"]
+
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
