@@ -527,24 +527,22 @@ def refine_poses(model: np.ndarray, pose: np.ndarray, rig: StereoRig, tool_px_le
     pose[frames, :3, 3] = translation0 + state[:, 3:]
     if not return_covariance:
         return pose
-    if chain is not None:
-        prior = prior + _information_from_chain(predict, state, observed, frame, huber_px, whitening, prior, chain[0])
     covariance[frames] = _pose_covariance(predict, state, rotation0, observed, frame, marker, huber_px, whitening,
-                                          prior, pixel_sigma_px, frames[frame])
+                                          prior, pixel_sigma_px, frames[frame],
+                                          chain_operator=None if chain is None else chain[0])
     return pose, covariance
 
 
-def _information_from_chain(predict, state, observed, frame, huber_px, whitening, prior, operator):
+def _information_from_chain(normal, operator):
     """(n, 6, 6) what the turning chain tells each frame's rotation, as a per-frame prior (rotation block only).
 
-    The chain's frames' rotations are solved together; each frame's marginal
-    rotation information, less what its own pixels and prior give, is what
-    the frames around add. Positions are marginalised first (they enter no
-    other frame).
+    ``normal`` (n, 6, 6) is each frame's own normal matrix (pixels and
+    prior). The chain's frames' rotations are solved together; each frame's
+    marginal rotation information, less what its own normal matrix gives, is
+    what the frames around add. Positions are marginalised first (they enter
+    no other frame).
     """
-    n = len(state)
-    hessian, _ = _huber_system(predict, state, observed, frame, n, huber_px, whitening)
-    normal = hessian + prior + 1e-9 * np.eye(6)
+    n = len(normal)
     own = normal[:, :3, :3] - normal[:, :3, 3:] @ np.linalg.solve(normal[:, 3:, 3:], normal[:, 3:, :3])
     rotation_columns = (6 * np.arange(n)[:, None] + np.arange(3)).ravel()
     coupled = operator[:, rotation_columns]
@@ -556,7 +554,7 @@ def _information_from_chain(predict, state, observed, frame, huber_px, whitening
 
 
 def _pose_covariance(predict, state, rotation0, observed, frame, marker, huber_px, whitening, prior, pixel_sigma_px,
-                     frame_index):
+                     frame_index, chain_operator=None):
     """(n, 6, 6) covariance of each frame's refined pose, left perturbation (rad, mm), from the final normal matrix.
 
     A sandwich ``A^-1 (sum_k G_k^T S_j G_k + s^2 P) A^-1``, ``A`` the normal
@@ -575,10 +573,10 @@ def _pose_covariance(predict, state, rotation0, observed, frame, marker, huber_p
     whitened units, each observation's local weight included; pooled in
     pixels instead, the depth noise of moving rendered sessions came out
     1.1-1.5 times too large (a dot turning away is noisier while it is
-    turned). Each block is the frame's own: what the turning chain adds to a
-    frame's rotation enters as a prior (see :func:`_information_from_chain`),
-    but the correlation it leaves between neighbouring frames' errors is
-    ignored.
+    turned). Each block is the frame's own: what the turning chain
+    (``chain_operator``, see :func:`_turn_chain`) adds to a frame's rotation
+    enters as a prior (see :func:`_information_from_chain`), but the
+    correlation it leaves between neighbouring frames' errors is ignored.
     """
     n = len(state)
     residual, jacobian, weight = _linearise(predict, state, observed, huber_px, whitening)
@@ -586,6 +584,8 @@ def _pose_covariance(predict, state, rotation0, observed, frame, marker, huber_p
     g = root[..., None] * jacobian
     hessian = np.zeros((n, 6, 6))
     np.add.at(hessian, frame, np.einsum("kri,krj->kij", g, g))
+    if chain_operator is not None:
+        prior = prior + _information_from_chain(hessian + prior + 1e-9 * np.eye(6), chain_operator)
     normal_inverse = np.linalg.inv(hessian + prior + 1e-9 * np.eye(6))
     leverage = np.einsum("kri,kij,ksj->krs", g, normal_inverse[frame], g)
     value, vector = np.linalg.eigh(np.eye(4) - leverage)
