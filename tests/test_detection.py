@@ -48,6 +48,20 @@ def test_detect_blobs_centres(models):
     assert np.all(blobs["score"] > 0.5) and np.all(np.abs(blobs["area"] - np.pi * 8**2) < 40)
 
 
+def test_a_frame_pair_measured_together_finds_what_each_image_alone_finds(models):
+    left, right = scene()[0], scene((3.4, -2.2), seed=1)[0]
+    right[:, :60] = 90  # the right image holds fewer discs: the jobs' blob counts differ
+    together = detection.detect_frames(models, [left, right])
+    for image, found in zip((left, right), together):
+        for kind, model in models.items():
+            alone = detection.detect_blobs(model, image)
+            assert len(found[kind]["x"]) == len(alone["x"]) > 0, kind
+            np.testing.assert_allclose(found[kind]["x"], alone["x"], atol=0.02)
+            np.testing.assert_allclose(found[kind]["y"], alone["y"], atol=0.02)
+            np.testing.assert_array_equal(found[kind]["area"], alone["area"])
+    assert len(together[0]["background"]["x"]) > len(together[1]["background"]["x"])
+
+
 def test_corrupted_frame_is_recorded_and_skipped(tmp_path, models, caplog):
     frames = [scene((i, 0))[0] for i in range(6)]
     left = write_video(tmp_path / "left.avi", frames)

@@ -7,7 +7,11 @@ simulated 640x480, loaded 2-core machine): MSER alone on the full-resolution
 posterior costs 5-12 ms per frame, our whole detection of one kind (HSV,
 lookup, blobs, refinement, centre) 2.8 ms; and on a posterior image (near 0
 or 1) MSER's stable regions are the thresholded components anyway, so it
-buys no accuracy.
+buys no accuracy. A frame pair's ~40 windows, of both cameras and both kinds,
+are measured together (:func:`detect_many`): on windows this small the cost
+is mostly per call, and one call for all four instead of one each took the
+detection of a pair from 6.5 to 5.2 ms (``benchmarks/bench_detection.py``'s
+frames, one thread, best of five rounds in one run).
 
 The centre is the centroid of each pixel's marker coverage, unmixed from its
 colour, not of its posterior: the posterior of a mixed edge pixel depends on
@@ -147,19 +151,22 @@ def _local_background(planes: list[np.ndarray], known: np.ndarray, steps: int) -
     # Stacked windows with a zero row between them, as the weight and the sums
     # of colour times weight: a pixel reached at a step takes the 3x3 sums of
     # its neighbours, so no division until the end.
-    weight = known.astype(np.float32)
-    sums = _stacked(np.stack([weight, *(plane * known for plane in planes)], axis=3), 1)
-    inner = _stacked(np.ones(known.shape, bool), 1)
-    for _ in range(steps):
-        reached = ((sums[..., 0] == 0) & inner).astype(np.uint8)
-        cv2.add(sums, cv2.boxFilter(sums, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT),
-                dst=sums, mask=reached)
-    sums = sums.reshape(n, size + 1, size, -1)[:, :size]
-    weight = sums[..., 0]
+    sums = np.zeros((n, size + 1, size, 1 + len(planes)), np.float32)
+    sums[:, :size, :, 0] = known
+    for k, plane in enumerate(planes):
+        np.multiply(plane, known, out=sums[:, :size, :, 1 + k])
     counts = np.maximum(known.reshape(n, -1).sum(axis=1, dtype=np.float32), 1)
+    means = [(sums[:, :size, :, 1 + k].reshape(n, -1).sum(axis=1) / counts)[:, None, None] for k in range(len(planes))]
+    flat = sums.reshape(n * (size + 1), size, -1)
+    for _ in range(steps):
+        reached = (sums[..., 0] == 0).view(np.uint8)
+        reached[:, size] = 0
+        cv2.add(flat, cv2.boxFilter(flat, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT),
+                dst=flat, mask=reached.reshape(n * (size + 1), size))
+    sums = sums[:, :size]
+    weight = sums[..., 0]
     spread = weight > 0
     weight = np.maximum(weight, np.float32(1e-6))
-    means = [((plane * known).reshape(n, -1).sum(axis=1) / counts)[:, None, None] for plane in planes]
     return [np.where(spread, sums[..., 1 + k] / weight, mean) for k, mean in enumerate(means)]
 
 
@@ -278,20 +285,35 @@ def _windows(image: np.ndarray, x0: np.ndarray, y0: np.ndarray, size: int) -> np
                  np.minimum(x0[:, None, None] + span[None, None, :], width - 1)]
 
 
+def _candidates(model: ColourModel, coarse: np.ndarray, scale: int, coarse_threshold: float):
+    """One image's candidate blobs: coarse boxes (m, 4) (left, top, w, h), their ids in the label image, the labels.
+
+    None when there is none.
+    """
+    binary = (coarse > coarse_threshold).astype(np.uint8)
+    # Outer contours give the boxes far cheaper than connectedComponentsWithStats
+    # (0.05 against 1 ms on 320x240); the plain labelling tells the blobs apart.
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return None
+    _, labels = cv2.connectedComponents(binary, connectivity=8)
+    boxes = np.array([cv2.boundingRect(contour) for contour in contours]).reshape(-1, 4)
+    starts = np.array([contour[0, 0] for contour in contours]).reshape(-1, 2)
+    _, _, w, h = boxes.T
+    # Loose limits: a coarse box is larger than its blob and blurred by the downsampling.
+    longest = 2 * np.sqrt(model.area_max * model.max_elongation / np.pi) + 2 * scale
+    keep = (w * h * scale**2 >= 0.5 * model.area_min) & (np.maximum(w, h) * scale <= longest)
+    if not keep.any():
+        return None
+    return boxes[keep], labels[starts[keep, 1], starts[keep, 0]], labels
+
+
 def detect_blobs(
     model: ColourModel,
     bgr_or_prob: np.ndarray,
     *,
-    threshold: float = 0.5,
-    grow_threshold: float = 0.25,
-    coarse_threshold: float = 0.3,
-    downsample: int = 2,
-    window_pad_px: int = 4,
-    centre_ring_px: int = 2,
-    min_area_px: float = 4.0,
-    block_detail_min_px: float | None = 16.0,
-    coverage_floor: float = 0.3,
     coarse: np.ndarray | None = None,
+    **params: Any,
 ) -> dict[str, np.ndarray]:
     """The marker blobs of one image.
 
@@ -313,6 +335,46 @@ def detect_blobs(
     bgr_or_prob : (h, w, 3) uint8 or (h, w) float
         A BGR image, or a probability image from :func:`colour.probability_image`
         (then searched at full resolution, its values taken as they are).
+    coarse : (h/d, w/d) float32, optional
+        The coarse probability image, where the caller has it already.
+    params
+        The detector's settings, see :func:`detect_many`.
+
+    Returns
+    -------
+    dict of (n,) float arrays
+        ``x``, ``y`` (px, pixel centres at integers), ``area`` (px in the
+        blob region), ``score`` (mean posterior inside the blob).
+    """
+    return detect_many([(model, bgr_or_prob, coarse)], **params)[0]
+
+
+def detect_many(
+    jobs: list[tuple[ColourModel, np.ndarray, np.ndarray | None]],
+    *,
+    threshold: float = 0.5,
+    grow_threshold: float = 0.25,
+    coarse_threshold: float = 0.3,
+    downsample: int = 2,
+    window_pad_px: int = 4,
+    centre_ring_px: int = 2,
+    min_area_px: float = 4.0,
+    block_detail_min_px: float | None = 16.0,
+    coverage_floor: float = 0.3,
+) -> list[dict[str, np.ndarray]]:
+    """The blobs of several (model, image) pairs, measured together, as :func:`detect_blobs` finds them.
+
+    The windows of all the images' blobs (a frame pair's, of both marker
+    kinds) are measured in one set of whole-array operations: on a frame
+    pair's ~40 small windows the cost is mostly the per-call overhead of
+    NumPy and OpenCV, so four calls' worth of windows cost little more than one.
+
+    Parameters
+    ----------
+    jobs : list of (ColourModel, image, coarse)
+        Each image a BGR (h, w, 3) uint8 image or an (h, w) probability image
+        (all of one sort), with its coarse probability image under that
+        model, or None to compute it.
     threshold : float
         Posterior above which a pixel seeds a blob.
     grow_threshold : float
@@ -349,67 +411,70 @@ def detect_blobs(
         few per cent of the marker's chroma, and that false coverage, one
         sided, summed over the ring's many pixels, pulls the centre. A floor
         leaves a symmetric blur edge's centroid where it is.
-    coarse : (h/d, w/d) float32, optional
-        The coarse probability image, where the caller has it already.
 
     Returns
     -------
-    dict of (n,) float arrays
-        ``x``, ``y`` (px, pixel centres at integers), ``area`` (px in the
-        blob region), ``score`` (mean posterior inside the blob).
+    list of dict of (n,) float arrays
+        Per job, as :func:`detect_blobs`.
     """
-    is_prob = bgr_or_prob.ndim == 2
+    is_prob = jobs[0][1].ndim == 2
+    if any((image.ndim == 2) != is_prob for _, image, _ in jobs):
+        raise ValueError("detect_many: mix of BGR and probability images")
     scale = 1 if is_prob else downsample
-    if is_prob:
-        coarse = np.asarray(bgr_or_prob, np.float32)
-    elif coarse is None:
-        coarse = coarse_probability([model], bgr_or_prob, downsample)[0]
-    height, width = bgr_or_prob.shape[:2]
-    binary = (coarse > coarse_threshold).astype(np.uint8)
-    # Outer contours give the boxes far cheaper than connectedComponentsWithStats
-    # (0.05 against 1 ms on 320x240); the plain labelling tells the blobs apart.
-    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    if not contours:
-        return _empty_blobs()
-    _, labels = cv2.connectedComponents(binary, connectivity=8)
-    boxes = np.array([cv2.boundingRect(contour) for contour in contours]).reshape(-1, 4)
-    starts = np.array([contour[0, 0] for contour in contours]).reshape(-1, 2)
-    left, top, w, h = boxes.T
-    # Loose limits: a coarse box is larger than its blob and blurred by the downsampling.
-    longest = 2 * np.sqrt(model.area_max * model.max_elongation / np.pi) + 2 * scale
-    keep = (w * h * scale**2 >= 0.5 * model.area_min) & (np.maximum(w, h) * scale <= longest)
-    if not keep.any():
-        return _empty_blobs()
-    left, top, w, h = left[keep], top[keep], w[keep], h[keep]
-    ids = labels[starts[keep, 1], starts[keep, 0]]
-    # One window size for all blobs of the image, so that all windows are
-    # measured in a handful of whole-array operations, not a Python loop.
-    # Windows start on the coarse grid, so that each window's coarse labels are
-    # a plain block of the label image, repeated to full resolution.
-    cells = int(np.ceil((max(w.max(), h.max()) * scale + 2 * window_pad_px) / scale))
+    found = []
+    for model, image, coarse in jobs:
+        if is_prob:
+            coarse = np.asarray(image, np.float32)
+        elif coarse is None:
+            coarse = coarse_probability([model], image, downsample)[0]
+        found.append(_candidates(model, coarse, scale, coarse_threshold))
+    present = [k for k, candidates in enumerate(found) if candidates is not None]
+    results = [_empty_blobs() for _ in jobs]
+    if not present:
+        return results
+    # One window size for all blobs, so that all windows are measured in a
+    # handful of whole-array operations, not a Python loop. Windows start on
+    # the coarse grid, so that each window's coarse labels are a plain block of
+    # the label image, repeated to full resolution.
+    widest = max(int(found[k][0][:, 2:].max()) for k in present)
+    cells = int(np.ceil((widest * scale + 2 * window_pad_px) / scale))
     size = cells * scale
-    x0 = (np.floor(left + w / 2 - cells / 2) * scale).astype(int)
-    y0 = (np.floor(top + h / 2 - cells / 2) * scale).astype(int)
-    # Windows moved inside the image (still on the coarse grid) are plain slices.
-    x0 = np.clip(x0, 0, max((width - size) // scale * scale, 0))
-    y0 = np.clip(y0, 0, max((height - size) // scale * scale, 0))
-    span = np.arange(size)
-    valid = ((x0[:, None, None] + span[None, None, :] < width) & (y0[:, None, None] + span[None, :, None] < height))
+    span, cell = np.arange(size), np.arange(cells)
+    job_of, x0s, y0s, valids, owns, windows = [], [], [], [], [], []
+    for k in present:
+        (left, top, w, h), ids, labels = found[k][0].T, found[k][1], found[k][2]
+        image = jobs[k][1]
+        height, width = image.shape[:2]
+        # Windows moved inside the image (still on the coarse grid) are plain slices.
+        x0 = np.clip((np.floor(left + w / 2 - cells / 2) * scale).astype(int), 0, max((width - size) // scale * scale, 0))
+        y0 = np.clip((np.floor(top + h / 2 - cells / 2) * scale).astype(int), 0, max((height - size) // scale * scale, 0))
+        valids.append((x0[:, None, None] + span[None, None, :] < width) & (y0[:, None, None] + span[None, :, None] < height))
+        block = labels[np.clip(y0[:, None, None] // scale + cell[None, :, None], 0, labels.shape[0] - 1),
+                       np.clip(x0[:, None, None] // scale + cell[None, None, :], 0, labels.shape[1] - 1)]
+        owns.append(block == ids[:, None, None])
+        windows.append(_windows(image, x0, y0, size))
+        job_of.append(np.full(len(x0), k))
+        x0s.append(x0)
+        y0s.append(y0)
+    job_of, x0, y0 = np.concatenate(job_of), np.concatenate(x0s), np.concatenate(y0s)
+    valid, own, pixels = np.concatenate(valids), np.concatenate(owns), np.concatenate(windows)
+    models = [model for model, _, _ in jobs]
+    limits = {name: np.array([getattr(model, name) for model in models], float)[job_of]
+              for name in ("area_min", "area_max", "max_elongation", "min_fill", "value_min")}
     if is_prob:
-        probability = _windows(coarse, x0, y0, size)
+        probability = pixels.astype(np.float32)
         grow = probability
     else:
-        pixels = _windows(bgr_or_prob, x0, y0, size)
         hsv = cv2.cvtColor(pixels.reshape(-1, size, 3), cv2.COLOR_BGR2HSV).reshape(pixels.shape)
-        probability = lut_lookup(model, hsv_index(hsv), hsv[..., 2])
+        index = hsv_index(hsv)
+        probability = np.empty(pixels.shape[:3], np.float32)
+        for k in present:
+            mine = job_of == k
+            probability[mine] = lut_lookup(models[k], index[mine], hsv[mine][..., 2])
         # A decoded frame's chroma is subsampled and quantised: the posterior of
         # single pixels is speckled, that of 3x3 means is not.
         grow = _box_sums(probability) / 9
-    cell = np.arange(cells)
-    block = labels[np.clip(y0[:, None, None] // scale + cell[None, :, None], 0, labels.shape[0] - 1),
-                   np.clip(x0[:, None, None] // scale + cell[None, None, :], 0, labels.shape[1] - 1)]
-    own = (block == ids[:, None, None]).astype(np.uint8).reshape(-1, cells)
-    near = cv2.dilate(own, np.ones((3, 3), np.uint8)).reshape(-1, cells, cells) > 0
+    near = cv2.dilate(own.astype(np.uint8).reshape(-1, cells), np.ones((3, 3), np.uint8)).reshape(-1, cells, cells) > 0
     near = near.repeat(scale, axis=1).repeat(scale, axis=2)
     seeds = probability > threshold
     # Growing bridges the one- or two-pixel gaps that chroma speckle leaves
@@ -434,7 +499,8 @@ def detect_blobs(
     else:
         # Background: beyond the ring and not another blob, or too dark to be a
         # marker (the instrument's shaded side next to its dots).
-        background = valid & ((~ring & (grow <= grow_threshold)) | (ring & (hsv[..., 2] < model.value_min)))
+        dark = hsv[..., 2] < limits["value_min"][:, None, None]
+        background = valid & ((~ring & (grow <= grow_threshold)) | (ring & dark))
         # Detail inside JPEG's 2x2 chroma blocks needs the windows on them (an
         # even downsample keeps them there); a blob of a few pixels is too
         # small for the interpolation between its blocks to mean anything.
@@ -445,10 +511,13 @@ def detect_blobs(
     weight, x, y, *_ = _patch_moments(weights, x0, y0)
     score = (probability * inside).sum(axis=(1, 2)) / np.maximum(area, 1)
     good = (
-        (area >= max(model.area_min, min_area_px)) & (area <= model.area_max)
-        & (elongation <= model.max_elongation) & (fill >= model.min_fill) & (weight > 0)
+        (area >= np.maximum(limits["area_min"], min_area_px)) & (area <= limits["area_max"])
+        & (elongation <= limits["max_elongation"]) & (fill >= limits["min_fill"]) & (weight > 0)
     )
-    return {"x": x[good], "y": y[good], "area": area[good].astype(float), "score": score[good].astype(float)}
+    for k in present:
+        mine = good & (job_of == k)
+        results[k] = {"x": x[mine], "y": y[mine], "area": area[mine].astype(float), "score": score[mine].astype(float)}
+    return results
 
 
 def coarse_probability(models: list[ColourModel], bgr: np.ndarray, downsample: int) -> list[np.ndarray]:
@@ -459,16 +528,24 @@ def coarse_probability(models: list[ColourModel], bgr: np.ndarray, downsample: i
     return [lut_lookup(model, index, hsv[..., 2]) for model in models]
 
 
-def detect_frame(
-    models: Mapping[str, ColourModel], bgr: np.ndarray, *, downsample: int = 2, **params: Any
-) -> dict[str, dict[str, np.ndarray]]:
-    """The blobs of every marker kind in one BGR frame, sharing the colour conversion."""
+def detect_frames(
+    models: Mapping[str, ColourModel], frames: list[np.ndarray], *, downsample: int = 2, **params: Any
+) -> list[dict[str, dict[str, np.ndarray]]]:
+    """The blobs of every marker kind in each BGR frame (a stereo pair's), measured together.
+
+    Each frame's colour conversion is shared by the kinds, and all the
+    windows of all frames and kinds are measured at once (:func:`detect_many`).
+
+    Returns
+    -------
+    list of dict
+        Per frame, marker kind to blobs as :func:`detect_blobs` returns them.
+    """
     kinds = list(models)
-    coarse = coarse_probability([models[k] for k in kinds], bgr, downsample)
-    return {
-        kind: detect_blobs(models[kind], bgr, downsample=downsample, coarse=prob, **params)
-        for kind, prob in zip(kinds, coarse)
-    }
+    jobs = [(models[kind], frame, coarse) for frame in frames
+            for kind, coarse in zip(kinds, coarse_probability([models[k] for k in kinds], frame, downsample))]
+    blobs = iter(detect_many(jobs, downsample=downsample, **params))
+    return [{kind: next(blobs) for kind in kinds} for _ in frames]
 
 
 def detect_images(
@@ -579,13 +656,16 @@ def detect_video(
     step = max(1, int(np.ceil(progress_every * n_frames)))
     began = time.perf_counter()
     for done, ((index, left), (_, right)) in enumerate(zip(streams["left"], streams["right"]), start=1):
+        decoded = {}
         for camera, frame in (("left", left), ("right", right)):
             if frame is None:
                 log.warning("%s: frame %d failed to decode; no detections for it", videos[camera], index)
                 failed[camera].append(index)
                 continue
             _check_frame_size("colour-marker", videos[camera], frame, expected)
-            for kind, blobs in detect_frame(models, frame, **params).items():
+            decoded[camera] = frame
+        for camera, blobs_by_kind in zip(decoded, detect_frames(models, list(decoded.values()), **params)):
+            for kind, blobs in blobs_by_kind.items():
                 found[camera][kind].append((index, blobs))
         if done % step == 0 or done == n_frames:
             elapsed = time.perf_counter() - began
