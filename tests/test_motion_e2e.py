@@ -97,6 +97,16 @@ def static_session(tmp_path_factory):
             "true_T": tool.trajectory(true_track, truth["T_to_first"], FPS)}
 
 
+@pytest.fixture(scope="module")
+def crossing_session(tmp_path_factory):
+    """The second instrument's tip held among the first's dots, 3 mm nearer the microscope, as in tying a knot."""
+    truth, rig, points, motion, annotated = _rendered(tmp_path_factory.mktemp("crossing"), "crossing", N_FRAMES,
+                                                      second_instrument=True, second_tip_mm=(2.0, -2.0, -3.0))
+    T = motion["T_to_first"]
+    model, track = _run_tool(rig, points, N_FRAMES, truth["tool_markers_body"].shape[0], T, annotated)
+    return {"truth": truth, "points": points, "track": track, "path": tool.trajectory(track, T, FPS)}
+
+
 def _working_area_errors(truth, T):
     """Per frame: error (mm) of T at the holder's centre and rotation error (deg)."""
     return bundle.transform_error(T, truth["T_to_first"], truth["background_markers"].mean(0))
@@ -204,6 +214,27 @@ def test_second_instrument_does_not_pull_the_fit(session):
     print(f"\nmatched points: {matched.sum()}, largest distance to a true marker of the first instrument "
           f"{own.max():.3f} mm")
     assert own.max() <= 0.5
+
+
+def test_a_second_instrument_among_the_dots_does_not_pull_the_fit(crossing_session):
+    truth, points, track, path = (crossing_session[k] for k in ("truth", "points", "track", "path"))
+    xyz, frame = tool._check_points(points["tool_xyz"], points["tool_frame"], N_FRAMES)
+    own = np.linalg.norm(truth["tool_markers_camera"][frame] - xyz[:, None], axis=2).min(1)
+    other = np.linalg.norm(truth["second_tool_markers_camera"][frame] - xyz[:, None], axis=2).min(1)
+    foreign = (track["marker_index"] >= 0) & (other < own)
+    apart_px = np.linalg.norm(truth["tool_px_left"][:, :, None] - truth["second_tool_px_left"][:, None], axis=3)
+    close = apart_px.min(axis=(1, 2)) < 15
+    tracked = path["tracked"]
+    alignment = rigid.fit_rigid(path["xyz"][tracked], truth["tool_centroid"][tracked])
+    error = np.full(N_FRAMES, np.nan)
+    error[tracked] = np.linalg.norm(rigid.apply(alignment, path["xyz"][tracked]) - truth["tool_centroid"][tracked], axis=1)
+    near, far = (np.sqrt(np.nanmean(error[where & tracked] ** 2)) for where in (close, ~close))
+    print(f"\ninstruments' dots within 15 px in {close.sum()} frames ({(close & tracked).sum()} tracked); the other "
+          f"instrument's points matched: {foreign.sum()} of {(other < own).sum()}; aligned error RMS there {near:.4f} "
+          f"mm, elsewhere {far:.4f} mm")
+    assert close.sum() >= 10 and (close & tracked).sum() >= 5
+    assert not foreign.any()
+    assert near <= 2 * far
 
 
 def _static_floor(static_session):

@@ -108,6 +108,10 @@ class Scene:
         Instrument motionless in the world (no intentional motion, no tremor).
     second_instrument : bool
         A second hand-held instrument with its own green dots and motion.
+    second_tip_mm : (float, float, float)
+        Where the second instrument's tip rests, from the first's nominal resting
+        place (x, y across the view, z along the optical axis: negative is
+        nearer the microscope); its shaft points the other way.
     drift_translation_mm, drift_rotation_deg : float
         Microscope drift per 10 s.
     n_bumps, bump_mm, bump_settle_s, bump_freq_hz : int, (float, float), float, float
@@ -175,6 +179,7 @@ class Scene:
     tremor_noise_band_hz: tuple[float, float] = (3.0, 14.0)
     static_tool: bool = False
     second_instrument: bool = False
+    second_tip_mm: tuple[float, float, float] = (4.5, 5.5, 0.0)
     drift_translation_mm: float = 0.5
     drift_rotation_deg: float = 0.2
     n_bumps: int = 1
@@ -239,7 +244,8 @@ def scene_for(condition: str, seed: int, **overrides) -> Scene:
         profile.update(drift_translation_mm=0.0, drift_rotation_deg=0.0, n_bumps=0,
                        holder_spacing_mm=2.2, holder_long_spacing_mm=2.2,
                        background_marker_diameter_mm=0.8, holder_arm_width_mm=1.8)
-    for key in ("image_size", "inner_corners", "holder_arm_heights_mm", "bump_mm", "tremor_noise_band_hz"):
+    for key in ("image_size", "inner_corners", "holder_arm_heights_mm", "bump_mm", "tremor_noise_band_hz",
+                "second_tip_mm"):
         if key in overrides:
             overrides[key] = tuple(overrides[key])
     profile.update(overrides)
@@ -768,7 +774,8 @@ def _instruments(scene: Scene) -> list[_Instrument]:
                          tremor_amplitude=scene.tremor_amplitude_mm, tremor_noise=scene.tremor_noise_mm,
                          static=scene.static_tool, grey=0.62)]
     if scene.second_instrument:
-        tools.append(_instrument(scene, rng, tip=np.array([3.0, 5.0, level]) + offset, azimuth_deg=100,
+        tools.append(_instrument(scene, rng, tip=np.array([-1.5, -0.5, level]) + scene.second_tip_mm + offset,
+                                 azimuth_deg=100,
                                  n_markers=3, radius=0.75, amplitude=3.0, max_freq=1.0,
                                  tremor_freq=rng.uniform(5, 12), tremor_amplitude=rng.uniform(0.04, 0.1),
                                  tremor_noise=0.01, static=False, grey=0.45))

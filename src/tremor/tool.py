@@ -1083,21 +1083,25 @@ def _labellings(model, points, tol_mm, *, limit=500):
     return sorted(found.values(), key=lambda c: (-len(c[1]), c[3]))
 
 
-def _acquire(model, points, tol_mm, near=None):
+def _acquire(model, points, tol_mm, near=None, posed=None, reach_mm=np.inf):
     """Pose from distance-consistent triples (no prediction needed); None when no triple fits.
 
-    The labelling matching most markers wins, then the one nearest ``near``
-    (a predicted centroid), then the best fitting.
+    Only labellings whose centroid lies within ``reach_mm`` of ``near`` (a
+    predicted centroid) and whose rotation is within ``posed`` (rotation
+    (3, 3), largest turn from it, degrees) are taken. The labelling matching
+    most markers wins, then the one turned least from ``posed``'s rotation
+    (another instrument's dots close by fit the model in another
+    orientation, and so does a nearly symmetric set turned end for end),
+    then the one nearest ``near``, then the best fitting.
     """
-    candidates = _labellings(model, points, tol_mm)
-    if not candidates:
-        return None
-
     def key(c):
         distance = 0.0 if near is None else float(np.linalg.norm(apply(c[0], model.mean(0)) - near))
-        return (-len(c[1]), distance, c[3])
+        turn = 0.0 if posed is None else _turn_deg(c[0][:3, :3], posed[0])
+        return (-len(c[1]), turn, distance, c[3])
 
-    return min(candidates, key=key)[0]
+    keys = [(key(c), c) for c in _labellings(model, points, tol_mm)]
+    keys = [(k, c) for k, c in keys if k[2] <= reach_mm and (posed is None or k[1] <= posed[1])]
+    return min(keys, key=lambda item: item[0])[1][0] if keys else None
 
 
 def track_tool(
@@ -1255,7 +1259,8 @@ def _centroid_covariance(pose, pose_covariance, centroid):
     return jacobian @ pose_covariance @ jacobian.transpose(0, 2, 1)
 
 
-def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, links, *, gate_mm, inlier_mm, turn_count=8):
+def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, links, *, gate_mm, inlier_mm, turn_count=8,
+            max_turn_deg=5.0):
     """Frame-to-frame tracking from ``start_frame`` (``start_pose`` its prediction, None: acquired), then backwards.
 
     Each prediction is the last tracked pose carried through the microscope
@@ -1263,6 +1268,9 @@ def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, links, *
     three or more markers (see :func:`_turn_rate`). ``links`` (k,) is each
     point's track (:func:`link_tracks`): a point on a track already matched
     carries that marker's identity into the frame (see :func:`_fit_frame`).
+    An acquisition turned more than ``max_turn_deg`` per frame from the
+    nearest frame of three or more markers is refused (as in
+    :func:`_turn_rate`, faster is a fit gone wrong).
 
     Returns
     -------
@@ -1302,7 +1310,14 @@ def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, links, *
                 predicted_pose[:3, :3] = (motion[i][:3, :3].T @ Rotation.from_rotvec(turn * (i - last)).as_matrix()
                                           @ motion[last][:3, :3] @ pose[last][:3, :3])
         known = {c: row_of_link[link] for c, link in enumerate(links[points_index]) if link in row_of_link}
-        transform, rows, cols = _fit_frame(model, points, predicted_pose, known, gate_mm=gate_mm, inlier_mm=inlier_mm)
+        # An acquisition turned faster than that since the nearest frame of three or more markers is a fit gone
+        # wrong: two of another instrument's dots and one of its own fit the model too, in another orientation.
+        posed = None
+        if turned:
+            k, rotation = min(turned, key=lambda item: abs(item[0] - i))
+            posed = (motion[i][:3, :3].T @ rotation, max_turn_deg * abs(i - k))
+        transform, rows, cols = _fit_frame(model, points, predicted_pose, known, posed, gate_mm=gate_mm,
+                                           inlier_mm=inlier_mm)
         if transform is None:
             continue
         row_of_link.update(zip(links[points_index[cols]].tolist(), rows.tolist()))
@@ -1375,13 +1390,15 @@ def _acquire_pair(model, points, tol_mm):
     return transform
 
 
-def _fit_frame(model, points, predicted_pose, known=None, *, gate_mm, inlier_mm):
+def _fit_frame(model, points, predicted_pose, known=None, posed=None, *, gate_mm, inlier_mm):
     """One frame's pose: gated association to the prediction, else acquisition from triples (pairs for a pair).
 
     ``known`` maps point rows to the model rows their tracks carry: where
     the prediction matches fewer than three markers, two or more such
     identities override it (a pair's roll drifts, and the prediction then
     gates the wrong dots), and an acquisition must agree with them.
+    ``posed`` is (rotation (3, 3), largest turn from it, degrees): an
+    acquisition turned further from that rotation is refused.
     """
     transform, rows, cols = None, np.zeros(0, dtype=int), np.zeros(0, dtype=int)
     if predicted_pose is not None:
@@ -1393,8 +1410,8 @@ def _fit_frame(model, points, predicted_pose, known=None, *, gate_mm, inlier_mm)
         rows, cols = carried_rows, carried_cols
     if len(rows) < 3 and len(points) >= 3:
         near = None if predicted_pose is None else apply(predicted_pose, model.mean(0))
-        acquired = _acquire(model, points, inlier_mm, near=near)
-        if acquired is not None and (near is None or np.linalg.norm(apply(acquired, model.mean(0)) - near) <= 5 * gate_mm):
+        acquired = _acquire(model, points, inlier_mm, near=near, posed=posed, reach_mm=5 * gate_mm)
+        if acquired is not None:
             acquired_rows, acquired_cols = _associate(apply(acquired, model), points, gate_mm)
             # A triple that fits only by renaming the predicted markers (an unmodelled marker standing in, or the
             # set turned end for end) must not override a tracked pair.
@@ -1410,7 +1427,9 @@ def _fit_frame(model, points, predicted_pose, known=None, *, gate_mm, inlier_mm)
         if len(rows) >= 3:
             transform, inliers = fit_rigid_robust(model[rows], points[cols], inlier_mm=inlier_mm)
             rows, cols = rows[inliers], cols[inliers]
-        elif len(rows) == 2 and predicted_pose is not None:
+        elif len(rows) == 2 and predicted_pose is not None and abs(
+                np.linalg.norm(np.subtract(*points[cols])) - np.linalg.norm(np.subtract(*model[rows]))) <= 2 * inlier_mm:
+            # A pair keeps its length: one of its dots with another instrument's dot beside the other rarely does.
             transform = np.eye(4)
             transform[:3, :3] = _align_pair(predicted_pose[:3, :3], model[rows], points[cols])
             transform[:3, 3] = points[cols].mean(0) - transform[:3, :3] @ model[rows].mean(0)
@@ -1421,6 +1440,12 @@ def _fit_frame(model, points, predicted_pose, known=None, *, gate_mm, inlier_mm)
     if len(rows) < 2:
         return None, rows, cols
     return transform, rows, cols
+
+
+def _turn_deg(rotation_a, rotation_b):
+    """Angle between two (3, 3) rotations, degrees."""
+    cosine = (np.trace(rotation_a @ rotation_b.T) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
 
 
 def _carried(known, model, points, tol_mm):
