@@ -30,9 +30,9 @@ FPS = 30.0
 TOOL_MODEL_FAILS = (
     "tool: model of 4 of 5 markers (the fifth is turned away: at most 0.44 of it is visible left, 0.55 right in "
     "frames 88-89 only; 0 blobs left, 2 right; and the true centroid of the other 4 is itself 0.109 mm RMS from "
-    "tool_centroid after alignment); measured RMSE 0.134 mm after alignment (0.502 unaligned); matched points, "
-    "none of them the second instrument's (the worst 7.7 mm from its markers), up to 0.97 mm from their marker, "
-    "3 of 259 beyond 0.5 mm (triangulation depth error)")
+    "tool_centroid after alignment); measured RMSE 0.135 mm after alignment (0.503 unaligned); matched points, "
+    "none of them the second instrument's (the nearest 5.7 mm from its markers), up to 0.97 mm from their marker, "
+    "3 of 256 beyond 0.5 mm (triangulation depth error of dots seen obliquely or half hidden)")
 
 # Issue 6: a motionless instrument under the moving microscope should show <= 0.01 mm in the tremor band. The floor
 # is the depth noise of the tool markers' triangulation (the true transforms give the same) and it is the detector's:
@@ -204,8 +204,20 @@ def test_tremor_band_is_recovered(session):
     assert abs(measured - true) <= 0.1 * true
 
 
+def test_no_point_of_the_second_instrument_is_matched(session):
+    truth, points, track = session["truth"], session["points"], session["track"]
+    xyz, frame = tool._check_points(points["tool_xyz"], points["tool_frame"], N_FRAMES)
+    matched = track["marker_index"] >= 0
+    own = np.linalg.norm(truth["tool_markers_camera"][frame] - xyz[:, None], axis=2).min(1)
+    other = np.linalg.norm(truth["second_tool_markers_camera"][frame] - xyz[:, None], axis=2).min(1)
+    print(f"\nthe second instrument's points: {(other < own).sum()}, matched {(matched & (other < own)).sum()}; "
+          f"nearest matched point to its markers {other[matched].min():.2f} mm")
+    assert (other < own).sum() >= 20 and matched.sum() >= 20
+    assert not (matched & (other < own)).any()
+
+
 @pytest.mark.xfail(strict=True, reason=TOOL_MODEL_FAILS)
-def test_second_instrument_does_not_pull_the_fit(session):
+def test_matched_points_lie_within_half_a_millimetre_of_their_dots(session):
     truth, points, track = session["truth"], session["points"], session["track"]
     xyz, frame = tool._check_points(points["tool_xyz"], points["tool_frame"], N_FRAMES)
     matched = track["marker_index"] >= 0
