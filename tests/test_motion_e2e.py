@@ -241,12 +241,15 @@ def test_a_second_instrument_among_the_dots_does_not_pull_the_fit(crossing_sessi
     error = np.full(N_FRAMES, np.nan)
     error[tracked] = np.linalg.norm(rigid.apply(alignment, path["xyz"][tracked]) - truth["tool_centroid"][tracked], axis=1)
     near, far = (np.sqrt(np.nanmean(error[where & tracked] ** 2)) for where in (close, ~close))
+    needed = _two_markers_visible(truth)
     print(f"\ninstruments' dots within 15 px in {close.sum()} frames ({(close & tracked).sum()} tracked); the other "
           f"instrument's points matched: {foreign.sum()} of {(other < own).sum()}; aligned error RMS there {near:.4f} "
-          f"mm, elsewhere {far:.4f} mm")
+          f"mm, elsewhere {far:.4f} mm; tracked {tracked[needed].mean():.3f} of {needed.sum()} frames with >= 2 "
+          "markers visible")
     assert close.sum() >= 10 and (close & tracked).sum() >= 5
     assert not foreign.any()
     assert near <= 2 * far
+    assert tracked[needed].mean() >= 0.95
 
 
 def _static_floor(static_session):

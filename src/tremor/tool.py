@@ -1263,14 +1263,16 @@ def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, links, *
             max_turn_deg=5.0):
     """Frame-to-frame tracking from ``start_frame`` (``start_pose`` its prediction, None: acquired), then backwards.
 
-    Each prediction is the last tracked pose carried through the microscope
-    motion and turned on at the rate of the last ``turn_count`` frames of
-    three or more markers (see :func:`_turn_rate`). ``links`` (k,) is each
-    point's track (:func:`link_tracks`): a point on a track already matched
-    carries that marker's identity into the frame (see :func:`_fit_frame`).
-    An acquisition turned more than ``max_turn_deg`` per frame from the
-    nearest frame of three or more markers is refused (as in
-    :func:`_turn_rate`, faster is a fit gone wrong).
+    Each prediction is the last tracked pose (or the last prediction that a
+    single marker, on the track its identity came by, moved onto itself)
+    carried through the microscope motion and turned on at the rate of the
+    last ``turn_count`` frames of three or more markers (see
+    :func:`_turn_rate`). ``links`` (k,) is each point's track
+    (:func:`link_tracks`): a point on a track already matched carries that
+    marker's identity into the frame (see :func:`_fit_frame`). An
+    acquisition turned more than ``max_turn_deg`` per frame from the nearest
+    frame of three or more markers is refused (as in :func:`_turn_rate`,
+    faster is a fit gone wrong).
 
     Returns
     -------
@@ -1289,9 +1291,12 @@ def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, links, *
     turned = collections.deque(maxlen=turn_count)
     turned_forward = []
     row_of_link = {}
+    # The pose each prediction starts from: the fitted one, or where a single marker, on its own track, pinned
+    # the prediction (it gives no pose, but keeps the prediction on the instrument while it moves).
+    reference = np.full((n_frames, 4, 4), np.nan)
     for i in list(range(start_frame, n_frames)) + list(range(start_frame - 1, -1, -1)):
         if i == start_frame - 1:
-            last = start_frame if used[start_frame] >= 2 else None
+            last = start_frame if np.isfinite(reference[start_frame]).all() else None
             # Going backwards, the rate comes from the frames just after the start, nearest last.
             near_start = sorted(turned_forward, key=lambda item: -item[0])[-turn_count:] if turned_forward else []
             turned = collections.deque(near_start, maxlen=turn_count)
@@ -1302,13 +1307,13 @@ def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, links, *
         elif last is None:
             predicted_pose = None
         else:
-            predicted_pose = np.linalg.inv(motion[i]) @ motion[last] @ pose[last]
+            predicted_pose = np.linalg.inv(motion[i]) @ motion[last] @ reference[last]
             # Turning on at the rate of the recent frames that give the whole rotation: a run of pairs gives none
             # about its axis, and the instrument may roll tens of degrees meanwhile.
             turn = _turn_rate(turned, i, last)
             if turn is not None:
                 predicted_pose[:3, :3] = (motion[i][:3, :3].T @ Rotation.from_rotvec(turn * (i - last)).as_matrix()
-                                          @ motion[last][:3, :3] @ pose[last][:3, :3])
+                                          @ motion[last][:3, :3] @ reference[last][:3, :3])
         known = {c: row_of_link[link] for c, link in enumerate(links[points_index]) if link in row_of_link}
         # An acquisition turned faster than that since the nearest frame of three or more markers is a fit gone
         # wrong: two of another instrument's dots and one of its own fit the model too, in another orientation.
@@ -1319,9 +1324,13 @@ def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, links, *
         transform, rows, cols = _fit_frame(model, points, predicted_pose, known, posed, gate_mm=gate_mm,
                                            inlier_mm=inlier_mm)
         if transform is None:
+            if predicted_pose is not None and len(rows) == 1 and known.get(int(cols[0])) == rows[0]:
+                reference[i] = predicted_pose
+                reference[i, :3, 3] += points[cols[0]] - apply(predicted_pose, model[rows[0]])
+                last = i
             continue
         row_of_link.update(zip(links[points_index[cols]].tolist(), rows.tolist()))
-        pose[i] = transform
+        pose[i] = reference[i] = transform
         used[i] = len(rows)
         if len(rows) >= 3:
             turned.append((i, motion[i][:3, :3] @ transform[:3, :3]))
