@@ -4,6 +4,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from scipy.optimize import least_squares
 
 from tremor import calibration, io, rigid
 
@@ -53,13 +54,63 @@ def test_lab_uses_every_pair_with_a_physical_model(lab_calibration):
     assert report["epipolar_px"] < report["rms_px"] * 2
 
 
-@pytest.mark.xfail(strict=True, reason="measured 1.212 px with saddle-fitted corners (1.229 detector's own, 1.302 "
-                   "cornerSubPix; 1.192 dropping corners above 2.5 x RMS instead of 3, held-out edges unchanged; a "
-                   "per-corner board shape fitted to the views gives 1.13 but held-out edge sd 0.040 vs 0.038 mm): "
-                   "corner noise on the worn print")
 def test_lab_stereo_rms(lab_calibration):
+    # The print is not flat: a flat board measured 1.212 px, the fitted board shape (0.28 mm high) 0.98 px.
     _, report = lab_calibration
+    print(f"lab stereo RMS {report['rms_px']:.4f} px, board height up to {report['board_height_mm']:.3f} mm")
     assert report["rms_px"] <= 1.2
+
+
+def _stereo_pose_rms(rig, board, left_px, right_px):
+    """Stereo RMS (px, OpenCV's definition) of (n, 3) board points (mm) at their best pose."""
+    _, rvec, tvec = cv2.solvePnP(board, left_px.astype(float), rig.K_left, rig.dist_left)
+
+    def residual(pose):
+        points = board @ cv2.Rodrigues(pose[:3])[0].T + pose[3:]
+        return np.concatenate([(rig.project(points, "left") - left_px).ravel(),
+                               (rig.project(points, "right") - right_px).ravel()])
+
+    fit = least_squares(residual, np.concatenate([rvec.ravel(), tvec.ravel()]), method="lm")
+    return float(np.sqrt(2 * np.mean(fit.fun ** 2)))
+
+
+def test_lab_board_shape_predicts_held_out_views(lab_detections, lab_calibration):
+    # The shape fitted on two thirds of the pairs must fit the other third better than a flat board does, so
+    # it is the print's, not the views' noise. A held-out view is placed on the board by its best of the
+    # board's symmetries and offsets (measured 1.345 px flat, 1.130 px shaped, every pair better by 0.14 px or
+    # more; 1.39 and 1.19 px leaving out one pair at a time).
+    rig, report = lab_calibration
+    views = [v for v in lab_detections["views"] if v["n"] in report["pairs_used"]]
+    cameras = {"left": (rig.K_left, rig.dist_left), "right": (rig.K_right, rig.dist_right)}
+    numbering = calibration.match_numbering(views, cameras, (11, 11), LAB_SQUARE_MM, image_size=rig.image_size)
+    sets = calibration._stereo_sets(views, numbering, LAB_SQUARE_MM)
+    flags = calibration.CAMERA_MODELS[report["model"]]
+    fold_of = np.arange(len(sets)) % 3
+    flat, shaped = [], []
+    for fold in range(3):
+        train = [s for s, f in zip(sets, fold_of) if f != fold]
+        flat_rig = calibration._calibrate(train, rig.image_size, flags, guess=rig, board_shape=False)[0]
+        shaped_rig, _, _, _, boards = calibration._calibrate(train, rig.image_size, flags, poses=True, guess=rig)
+        shape = calibration._BoardShape.place(train)
+        reference = np.asarray(train[shape.reference]["common"][0], float)[:, :2]
+        shape.coefficients = np.linalg.lstsq(calibration._height_terms(reference, shape.centre, shape.half),
+                                             boards[shape.reference][:, 2], rcond=None)[0]
+        for s in (s for s, f in zip(sets, fold_of) if f == fold):
+            objects, left_px, right_px = (np.asarray(a, float) for a in s["common"])
+            flat.append(_stereo_pose_rms(flat_rig, objects, left_px, right_px))
+            candidates = []
+            for M, t in shape._candidates(objects[:, :2]):
+                board = objects.copy()
+                board[:, 2] = np.linalg.det(M) * calibration._height_terms(
+                    objects[:, :2] @ M.T + t, shape.centre, shape.half) @ shape.coefficients
+                candidates.append(_stereo_pose_rms(shaped_rig, board, left_px, right_px))
+            shaped.append(min(candidates))
+    flat, shaped = np.array(flat), np.array(shaped)
+    print(f"held-out pairs' stereo RMS: flat board {np.sqrt(np.mean(flat ** 2)):.3f} px, "
+          f"fitted board {np.sqrt(np.mean(shaped ** 2)):.3f} px, better in {np.sum(shaped < flat)} of {len(flat)} "
+          f"(least gain {np.min(flat - shaped):.3f} px)")
+    assert np.sqrt(np.mean(shaped ** 2)) < 0.9 * np.sqrt(np.mean(flat ** 2))
+    assert np.all(shaped < flat)
 
 
 @pytest.fixture(scope="module")
@@ -183,6 +234,49 @@ def test_lab_partial_board_has_every_line(lab_detections):
         edges = np.array([np.linalg.norm(pixels[index[(x + dx, y + dy)]] - pixels[k]) for (x, y), k in index.items()
                           for dx, dy in ((1, 0), (0, 1)) if (x + dx, y + dy) in index])
         assert len(objects) >= 88 and edges.max() < 1.5 * np.median(edges)
+
+
+def _bent_board_sets(coefficients, seed=0, n_views=10, noise_px=0.2):
+    """Stereo sets of an 11 x 11 board of 2 mm squares whose height is ``coefficients`` of the board shape, the
+    numbering of each view starting at a random corner, the last view partial; and each view's true heights (mm)."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[7000.0, 0, 599.5], [0, 7000.0, 449.5], [0, 0, 1]])
+    rig = calibration.StereoRig(K, np.zeros(5), K.copy(), np.zeros(5), cv2.Rodrigues(np.array([0.0, -0.11, 0.0]))[0],
+                                np.array([31.0, 0.0, 5.6]), (1200, 900))
+    grid = np.stack(np.meshgrid(np.arange(11), np.arange(11)), -1).reshape(-1, 2).astype(float)
+    centre = np.array([5.0, 5.0])
+    physical = calibration._height_terms(grid * 2.0, centre * 2.0, 10.0) @ coefficients
+    sets, truth = [], []
+    for n in range(n_views):
+        tilt = np.radians(rng.uniform(30, 45))
+        R = cv2.Rodrigues(np.array([tilt, 0, 0]))[0] @ cv2.Rodrigues(np.array([0, 0, rng.uniform(0, 2 * np.pi)]))[0]
+        board = np.column_stack([grid * 2.0, physical])
+        t = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), 270.0]) - R @ np.array([10.0, 10.0, 0.0])
+        points = board @ R.T + t
+        left = rig.project(points, "left") + rng.normal(0, noise_px, (len(grid), 2))
+        right = rig.project(points, "right") + rng.normal(0, noise_px, (len(grid), 2))
+        M = calibration._SYMMETRIES[rng.integers(8)]
+        numbered = (grid - centre) @ M.T + centre
+        keep = np.ones(len(grid), bool) if n < n_views - 1 else numbered[:, 1] <= 7
+        numbered = numbered[keep] - numbered[keep].min(axis=0)
+        objects = np.column_stack([numbered * 2.0, np.zeros(keep.sum())]).astype(np.float32)
+        left, right = left[keep].astype(np.float32), right[keep].astype(np.float32)
+        sets.append({"n": n, "partial": n == n_views - 1, "left": (objects, left), "right": (objects, right),
+                     "common": (objects, left, right)})
+        truth.append(np.linalg.det(M) * physical[keep])
+    return sets, truth
+
+
+@pytest.mark.parametrize("coefficients", [np.array([0, -0.03, 0, 0, 0, 0, 0.2]), np.zeros(7)])
+def test_board_shape_recovers_a_bent_board(coefficients):
+    sets, truth = _bent_board_sets(coefficients)
+    flags = calibration.CAMERA_MODELS["k1_centre"]
+    _, flat_rms, _ = calibration._calibrate(sets, (1200, 900), flags, board_shape=False)
+    _, rms, _, _, boards = calibration._calibrate(sets, (1200, 900), flags, poses=True)
+    errors = np.concatenate([board[:, 2] - z for board, z in zip(boards, truth)])
+    print(f"flat {flat_rms:.3f} px, shaped {rms:.3f} px, height error rms {np.sqrt(np.mean(errors ** 2)):.4f} mm")
+    assert np.sqrt(np.mean(errors ** 2)) < 0.01
+    assert rms < 0.3  # the noise alone: 0.2 px per coordinate is 0.28 px per corner
 
 
 def _checker_corner_image(corner, angle_deg, size=80, supersample=8):

@@ -231,7 +231,7 @@ def saddle_points(image_grey: np.ndarray, corners: np.ndarray, half: int, iterat
     is a saddle; a Gaussian-weighted least-squares quadratic uses every pixel
     of the window, so it averages JPEG blocking and worn ink better than the
     detector's own fit or ``cornerSubPix`` (lab held-out edge sd 0.038 vs
-    0.042 and 0.097 mm; RMS 1.21 vs 1.23 and 1.30 px).
+    0.042 and 0.097 mm; RMS 1.21 vs 1.23 and 1.30 px, on a flat board).
 
     Parameters
     ----------
@@ -614,20 +614,216 @@ def _mono(sets, side, image_size, flags, guess=None):
     return K, dist.ravel()
 
 
-def _calibrate(sets, image_size, flags, poses=False, guess: StereoRig | None = None):
-    """Mono then joint stereo calibration, warm-started from ``guess``; returns (rig, rms, per-view (n, 2) RMS px[, board poses])."""
-    K_l, d_l = _mono(sets, "left", image_size, flags, None if guess is None else (guess.K_left, guess.dist_left))
-    K_r, d_r = _mono(sets, "right", image_size, flags, None if guess is None else (guess.K_right, guess.dist_right))
-    objects, left_px, right_px = zip(*(s["common"] for s in sets))
+def _stereo_calibrate(sets, image_size, flags, guess, heights=None, mono=True):
+    """Mono (unless not ``mono``) then joint stereo calibration; returns (rig, rms, per-view (n, 2) RMS px, board poses).
+
+    ``heights(k, xy)`` gives the (n,) heights (mm) of view ``k``'s (n, 2)
+    board points; None is a flat board. Without ``mono`` the stereo
+    calibration starts from the intrinsics of ``guess``.
+    """
+    def board(k, points):
+        points = np.array(points, dtype=np.float64)
+        if heights is not None:
+            points[:, 2] = heights(k, points[:, :2])
+        return points.astype(np.float32)
+
+    if mono:
+        views = [{side: (board(k, s[side][0]), s[side][1]) for side in ("left", "right")} for k, s in enumerate(sets)]
+        K_l, d_l = _mono(views, "left", image_size, flags, None if guess is None else (guess.K_left, guess.dist_left))
+        K_r, d_r = _mono(views, "right", image_size, flags, None if guess is None else (guess.K_right, guess.dist_right))
+    else:
+        K_l, d_l, K_r, d_r = guess.K_left.copy(), guess.dist_left.copy(), guess.K_right.copy(), guess.dist_right.copy()
     result = cv2.stereoCalibrateExtended(
-        list(objects), list(left_px), list(right_px), K_l, d_l, K_r, d_r, image_size, None, None,
+        [board(k, s["common"][0]) for k, s in enumerate(sets)], [s["common"][1] for s in sets],
+        [s["common"][2] for s in sets], K_l, d_l, K_r, d_r, image_size, None, None,
         flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS, criteria=_CRITERIA)
     rms, K_l, d_l, K_r, d_r, R, T = result[:7]
     rig = StereoRig(K_l, d_l.ravel(), K_r, d_r.ravel(), R, T.ravel(), tuple(image_size))
-    per_view = np.asarray(result[-1]).reshape(-1, 2)
-    if poses:
-        return rig, float(rms), per_view, list(zip(result[9], result[10]))
-    return rig, float(rms), per_view
+    return rig, float(rms), np.asarray(result[-1]).reshape(-1, 2), list(zip(result[9], result[10]))
+
+
+def _calibrate(sets, image_size, flags, poses=False, guess: StereoRig | None = None, board_shape: bool = True):
+    """Stereo calibration, warm-started from ``guess``, of a board that need not be flat.
+
+    With ``board_shape`` the board's height is fitted as one cubic surface
+    for every view (:class:`_BoardShape`), alternating with the rig and the
+    poses until the RMS settles (:data:`_SHAPE_TOLERANCE`).
+
+    Returns
+    -------
+    rig : StereoRig
+    rms : float
+        OpenCV's stereo RMS: sqrt of the summed squared left and right
+        residuals over twice the number of common corners, px.
+    per_view : (n, 2) ndarray
+        Left and right RMS per view, px.
+    board_poses, boards : list
+        With ``poses``: each view's board pose (rvec, tvec) in the left
+        camera and its (n, 3) common corners on the fitted board, mm.
+    """
+    rig, rms, per_view, board_poses = _stereo_calibrate(sets, image_size, flags, guess)
+    shape = _BoardShape.place(sets) if board_shape else None
+    for _ in range(_SHAPE_ROUNDS if shape is not None else 0):
+        coefficients = shape.coefficients
+        shape.refit(rig, sets, board_poses)
+        try:
+            fitted = _stereo_calibrate(sets, image_size, flags, rig, shape.heights, mono=False)
+        except cv2.error:  # a freed principal point left the image on the way: the last rig stands
+            shape.coefficients = coefficients
+            break
+        converged = fitted[1] > (1 - _SHAPE_TOLERANCE) * rms
+        rig, rms, per_view, board_poses = fitted
+        if converged:
+            break
+    if not poses:
+        return rig, rms, per_view
+    boards = []
+    for k, s in enumerate(sets):
+        points = np.array(s["common"][0], dtype=np.float64)
+        if shape is not None:
+            points[:, 2] = shape.heights(k, points[:, :2])
+        boards.append(points)
+    return rig, rms, per_view, board_poses, boards
+
+
+# The board shape alternates with the rig until a round lowers the RMS by less than this fraction.
+_SHAPE_TOLERANCE = 1e-3
+_SHAPE_ROUNDS = 5
+
+
+def _height_terms(xy: np.ndarray, centre: np.ndarray, half: float) -> np.ndarray:
+    """(n, 7) quadratic and cubic monomials of (n, 2) board points (mm), scaled by the board's half-width.
+
+    The constant and linear terms of a height are a board pose, so they are left out.
+    """
+    u, v = ((np.asarray(xy, float) - centre) / half).T
+    return np.column_stack([u * u, u * v, v * v, u ** 3, u * u * v, u * v * v, v ** 3])
+
+
+class _BoardShape:
+    """A board's height (mm, along its normal) as one cubic polynomial over the board, shared by every view.
+
+    A printed board is not flat: the lab's print rises and falls by up to
+    0.28 mm, mostly as a cubic along one side, and on views tilted 37
+    degrees that moves corners by up to a pixel along the tilt, which a flat
+    board leaves as reprojection error (RMS 1.21 px flat, 0.98 px fitted;
+    fitted on the other views, the shape lowers every held-out view's stereo
+    RMS, 1.39 to 1.19 px overall). One shape for all views adds seven
+    unknowns; a shape per view also fits each view's noise (lab held-out
+    edge sd 0.0378 mm). A square board's numbering starts at a different
+    corner in each view and a partial board's has an unknown offset, so each
+    view is placed on a reference view (the one with the most corners, a
+    whole board) by the symmetry and offset under which the height fitted to
+    that view alone agrees best with the reference's own.
+
+    Attributes
+    ----------
+    coefficients : (7,) ndarray
+        Of :func:`_height_terms` in the reference view's board frame, mm.
+    placements : list of ((2, 2), (2,)) or None
+        Per view, the symmetry ``M`` and offset ``t`` (mm) that map its board
+        points ``p`` to the reference's, ``M @ p + t``; None until placed.
+    """
+
+    def __init__(self, grid: np.ndarray, square: float, n_views: int, reference: int):
+        self.low, self.high, self.square, self.reference = grid.min(axis=0), grid.max(axis=0), square, reference
+        self.centre, self.half = (self.low + self.high) / 2, float(np.max(self.high - self.low) / 2)
+        self.coefficients = np.zeros(7)
+        self.placements: list = [None] * n_views
+        self.placements[reference] = (np.eye(2), np.zeros(2))
+
+    @classmethod
+    def place(cls, sets) -> "_BoardShape | None":
+        """A flat shape over the sets' reference view, or None when no view shows the whole board."""
+        counts = [len(s["common"][0]) for s in sets]
+        reference = int(np.argmax(counts))
+        grid = np.asarray(sets[reference]["common"][0], float)[:, :2]
+        steps = np.diff(np.unique(np.round(grid, 6)))
+        if len(steps) == 0 or np.max(np.ptp(grid, axis=0)) == 0:
+            return None
+        square = float(steps.min())
+        nodes = np.prod(np.round(np.ptp(grid, axis=0) / square) + 1)
+        return cls(grid, square, len(sets), reference) if nodes == counts[reference] else None
+
+    def heights(self, k: int, xy: np.ndarray) -> np.ndarray:
+        """(n,) heights (mm) of view ``k``'s (n, 2) board points (mm); 0 where the view is not placed."""
+        if self.placements[k] is None:
+            return np.zeros(len(xy))
+        return self._terms(k, xy) @ self.coefficients
+
+    def _terms(self, k, xy):
+        M, t = self.placements[k]
+        # A mirrored numbering turns the board over, so its heights change sign.
+        return np.linalg.det(M) * _height_terms(np.asarray(xy, float) @ M.T + t, self.centre, self.half)
+
+    def _candidates(self, xy):
+        """Every (M, t) that puts (n, 2) board points (mm) on the reference's grid."""
+        out = []
+        for M in _SYMMETRIES:
+            turned = np.asarray(xy, float) @ M.T
+            first = np.round((self.low - turned.min(axis=0)) / self.square)
+            last = np.round((self.high - turned.max(axis=0)) / self.square)
+            out += [(M.astype(float), np.array([i, j]) * self.square)
+                    for i in np.arange(first[0], last[0] + 1) for j in np.arange(first[1], last[1] + 1)]
+        return out
+
+    @staticmethod
+    def _normal_equations(rig, s, rvec, tvec, terms, lifted):
+        """(A, b) of a Gauss-Newton step of height coefficients on one view, its pose set free.
+
+        ``terms`` (n, m) maps the coefficients to the common corners'
+        heights, ``lifted`` (n,) are their current heights (mm). The pose is
+        eliminated (Schur complement), so the step is the part of the
+        residual that moving the board cannot take up.
+        """
+        objects, left_px, right_px = s["common"]
+        flat = np.asarray(objects, float)
+
+        def predict(pose, lift=0.0):
+            R = cv2.Rodrigues(pose[:3])[0]
+            board = flat @ R.T + pose[3:] + np.outer(lifted + lift, R[:, 2])
+            return np.hstack([rig.project(board, "left"), rig.project(board, "right")]).ravel()
+
+        pose = np.concatenate([np.ravel(rvec), np.ravel(tvec)]).astype(float)
+        base = predict(pose)
+        residual = base - np.hstack([left_px, right_px]).ravel()
+        response = ((predict(pose, 1e-3) - base) / 1e-3).reshape(-1, 4)  # px per mm of height, per corner
+        J_c = (response[:, :, None] * terms[:, None, :]).reshape(-1, terms.shape[1])
+        steps = np.array([1e-6] * 3 + [1e-4] * 3)
+        J_p = np.column_stack([(predict(pose + step) - base) / step[i] for i, step in enumerate(np.diag(steps))])
+        J_c = J_c - J_p @ np.linalg.lstsq(J_p, J_c, rcond=None)[0]
+        return J_c.T @ J_c, -J_c.T @ residual
+
+    def refit(self, rig: StereoRig, sets, board_poses) -> None:
+        """One Gauss-Newton step of the coefficients given the rig and poses; places the views first."""
+        if any(p is None for p in self.placements):
+            self._place(rig, sets, board_poses)
+        A, b = np.zeros((7, 7)), np.zeros(7)
+        for k, (s, (rvec, tvec)) in enumerate(zip(sets, board_poses)):
+            if self.placements[k] is None:
+                continue
+            xy = np.asarray(s["common"][0], float)[:, :2]
+            a_k, b_k = self._normal_equations(rig, s, rvec, tvec, self._terms(k, xy), self.heights(k, xy))
+            A, b = A + a_k, b + b_k
+        self.coefficients = self.coefficients + np.linalg.lstsq(A, b, rcond=None)[0]
+
+    def _place(self, rig, sets, board_poses):
+        """Place each view by the symmetry and offset that best match its own fitted height to the reference's."""
+        own = []
+        for s, (rvec, tvec) in zip(sets, board_poses):
+            xy = np.asarray(s["common"][0], float)[:, :2]
+            terms = _height_terms(xy, self.centre, self.half)
+            own.append(np.linalg.lstsq(*self._normal_equations(rig, s, rvec, tvec, terms, np.zeros(len(xy))),
+                                       rcond=None)[0])
+        for k, s in enumerate(sets):
+            if self.placements[k] is not None:
+                continue
+            xy = np.asarray(s["common"][0], float)[:, :2]
+            mine = _height_terms(xy, self.centre, self.half) @ own[k]
+            misfits = [(np.sum((mine - np.linalg.det(M) * _height_terms(xy @ M.T + t, self.centre, self.half)
+                                @ own[self.reference]) ** 2), i, (M, t))
+                       for i, (M, t) in enumerate(self._candidates(xy))]
+            self.placements[k] = min(misfits)[2] if misfits else None
 
 
 def epipolar_px(rig: StereoRig, sets) -> float:
@@ -643,13 +839,14 @@ def epipolar_px(rig: StereoRig, sets) -> float:
     return float(np.mean(np.concatenate([d_l, d_r])))
 
 
-def _drop_outlier_corners(sets, image_size, factor) -> int:
+def _drop_outlier_corners(sets, image_size, factor, board_shape=True) -> int:
     """Drop, in place, common corners whose stereo residual exceeds ``factor`` times the RMS."""
-    rig, rms, _, poses = _calibrate(sets, image_size, CAMERA_MODELS[_ROUGH], poses=True)
+    rig, rms, _, poses, boards = _calibrate(sets, image_size, CAMERA_MODELS[_ROUGH], poses=True,
+                                            board_shape=board_shape)
     dropped = 0
-    for s, (rvec, tvec) in zip(sets, poses):
+    for s, (rvec, tvec), fitted in zip(sets, poses, boards):
         objects, left_px, right_px = s["common"]
-        board = objects @ cv2.Rodrigues(rvec)[0].T + np.ravel(tvec)
+        board = fitted.astype(float) @ cv2.Rodrigues(rvec)[0].T + np.ravel(tvec)
         residual = np.maximum(np.linalg.norm(rig.project(board, "left") - left_px, axis=1),
                               np.linalg.norm(rig.project(board, "right") - right_px, axis=1))
         keep = residual <= factor * rms
@@ -686,7 +883,7 @@ def implausible(rig: StereoRig, *, max_pp_offset: float = 0.15, max_aspect: floa
     return None
 
 
-def _select_model(sets, image_size, models, folds, min_gain, plausibility):
+def _select_model(sets, image_size, models, folds, min_gain, plausibility, board_shape=True):
     """Stepwise over the plausible models: a later one must cut the held-out error by ``min_gain``.
 
     Returns the chosen name, the held-out RMS px per model tried and the
@@ -695,14 +892,15 @@ def _select_model(sets, image_size, models, folds, min_gain, plausibility):
     fold_of = np.arange(len(sets)) % min(folds, len(sets))
     scores, set_aside, chosen = {}, {}, None
     for name in models:
-        reason = implausible(_calibrate(sets, image_size, CAMERA_MODELS[name])[0], **plausibility)
+        reason = implausible(_calibrate(sets, image_size, CAMERA_MODELS[name], board_shape=board_shape)[0],
+                             **plausibility)
         if reason:
             set_aside[name] = reason
             continue
         errors = []
         for fold in np.unique(fold_of):
             train = [s for s, f in zip(sets, fold_of) if f != fold]
-            rig = _calibrate(train, image_size, CAMERA_MODELS[name])[0]
+            rig = _calibrate(train, image_size, CAMERA_MODELS[name], board_shape=board_shape)[0]
             errors += [board_fit_px(rig, *s["common"]) for s, f in zip(sets, fold_of) if f == fold]
         scores[name] = float(np.sqrt(np.mean(np.square(errors))))
         if chosen is None or scores[name] < scores[chosen] * (1 - min_gain):
@@ -728,6 +926,7 @@ def calibrate_detections(
     max_pp_offset: float = 0.15,
     max_aspect: float = 0.01,
     max_distortion: float = 5.0,
+    board_shape: bool = True,
 ) -> tuple[StereoRig, dict]:
     """Calibrate the stereo rig from boards found by :func:`detect_pairs`.
 
@@ -756,12 +955,16 @@ def calibrate_detections(
     max_pp_offset, max_aspect, max_distortion : float
         A candidate model outside these bounds is set aside (see
         :func:`implausible`) before the held-out comparison.
+    board_shape : bool
+        Fit the printed board's height as one smooth surface for all views
+        (:class:`_BoardShape`); False takes the board as flat.
 
     Returns
     -------
     rig : StereoRig
     report : dict
         ``rms_px``, ``epipolar_px``, ``rms_left_px``, ``rms_right_px``,
+        ``board_height_mm`` (largest height of the fitted board at a corner),
         ``pairs_used`` (list of n), ``partial`` (n of pairs with partial
         boards), ``skipped``, ``rejected`` (``{"n", "reason"}``), ``model``,
         ``model_flags``, ``held_out_px`` (per candidate model),
@@ -776,8 +979,15 @@ def calibrate_detections(
 
     def enough(count):
         if count < 3:
-            reasons = "; ".join(f"{s['n']}: {s['reason']}" for s in skipped) or "none found"
-            raise io.InputError(f"{source}: only {count} usable calibration pairs, at least 3 needed ({reasons})")
+            pairs_by_reason: dict[str, list[str]] = {}
+            for item in skipped:
+                pairs_by_reason.setdefault(item["reason"], []).append(str(item["n"]))
+            reasons = "; ".join(f"{', '.join(ns)}: {why}" for why, ns in pairs_by_reason.items()) or "none found"
+            board = detections.get("inner_corners")
+            hint = "" if board is None else (
+                f"; check that the board has {_size_name(tuple(board))} inner corners (checkerboard.inner_corners in "
+                "session.yaml, --board for tremor calibrate)")
+            raise io.InputError(f"{source}: only {count} usable calibration pairs, at least 3 needed ({reasons}){hint}")
 
     enough(len(views))
     cameras = {side: _mono([{side: (v[side][0].astype(np.float32), v[side][1])} for v in views], side, image_size,
@@ -793,7 +1003,7 @@ def calibrate_detections(
     enough(len(sets))
     rejected = []
     while True:
-        _, _, per_view = _calibrate(sets, image_size, CAMERA_MODELS[_ROUGH])
+        _, _, per_view = _calibrate(sets, image_size, CAMERA_MODELS[_ROUGH], board_shape=board_shape)
         error = per_view.max(axis=1)
         limit = max(reject_factor * np.median(error), reject_min_px)
         worst = int(error.argmax())
@@ -802,17 +1012,19 @@ def calibrate_detections(
         rejected.append({"n": sets[worst]["n"], "reason": f"reprojection RMS {error[worst]:.2f} px, above "
                                                           f"{reject_factor:g} x the median pair's {np.median(error):.2f} px"})
         sets.pop(worst)
-    dropped = _drop_outlier_corners(sets, image_size, corner_factor)
+    dropped = _drop_outlier_corners(sets, image_size, corner_factor, board_shape)
     plausibility = {"max_pp_offset": max_pp_offset, "max_aspect": max_aspect, "max_distortion": max_distortion}
     if model is None:
-        model, scores, set_aside = _select_model(sets, image_size, models, folds, min_gain, plausibility)
+        model, scores, set_aside = _select_model(sets, image_size, models, folds, min_gain, plausibility, board_shape)
     else:
         scores, set_aside = {}, {}
-    rig, rms, per_view = _calibrate(sets, image_size, CAMERA_MODELS[model])
+    rig, rms, per_view, _, boards = _calibrate(sets, image_size, CAMERA_MODELS[model], poses=True,
+                                               board_shape=board_shape)
     counts = np.array([len(s["common"][0]) for s in sets])
     side_rms = np.sqrt((per_view ** 2 * counts[:, None]).sum(axis=0) / counts.sum())
     report = {
         "rms_px": rms, "epipolar_px": epipolar_px(rig, sets),
+        "board_height_mm": float(max(np.abs(board[:, 2]).max() for board in boards)),
         "rms_left_px": float(side_rms[0]), "rms_right_px": float(side_rms[1]),
         "pairs_used": [s["n"] for s in sets], "partial": [s["n"] for s in sets if s["partial"]],
         "skipped": skipped, "rejected": rejected, "corners_dropped": dropped,
@@ -869,5 +1081,6 @@ def write_calibration(path: str | os.PathLike, rig: StereoRig, report: dict, *, 
         "pairs": [int(n) for n in report["pairs_used"]], "partial_pairs": [int(n) for n in report["partial"]],
         "skipped": report["skipped"], "rejected": report["rejected"],
         "model": report["model"], "model_flags": int(report["model_flags"]), "held_out_px": report["held_out_px"],
+        "board_height_mm": report["board_height_mm"],
     }
     return io.write_h5(path, rig.to_datasets(), session=session, params=params, attrs=attrs)
