@@ -34,6 +34,7 @@ calibration:
   corner_factor: 3.0              # a corner further than this x RMS from the fit is dropped
   reject_factor: 4.0              # a view whose error exceeds this x the median view's is rejected (and reported)
   max_pp_offset: 0.15             # a principal point further from the image centre (fraction of size) is implausible
+  board_shape: true               # fit the printed board's height (a print is not flat: the lab's rises 0.28 mm); false: flat
 
 colour:
   background_n_components: null   # mixture components of the blue model; null: chosen by BIC

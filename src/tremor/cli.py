@@ -58,14 +58,17 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from tremor import calibration
 
-    params = {"inner_corners": list(args.board), "square_mm": args.square_mm, "refine": args.subpix}
-    rig, report = calibration.calibrate_folder(args.calibration_dir, args.board, args.square_mm, refine=params["refine"])
+    params = {"inner_corners": list(args.board), "square_mm": args.square_mm, "refine": args.subpix,
+              "board_shape": not args.flat_board}
+    rig, report = calibration.calibrate_folder(args.calibration_dir, args.board, args.square_mm, refine=params["refine"],
+                                               board_shape=params["board_shape"])
     calibration.write_calibration(args.output, rig, report, session=Path(args.calibration_dir).name, params=params)
     payload = {"rms_px": report["rms_px"], "pairs_used": report["pairs_used"], "skipped": report["skipped"]}
     lines = [
         f"stereo RMS {report['rms_px']:.3f} px, epipolar error {report['epipolar_px']:.3f} px",
         f"pairs used ({len(report['pairs_used'])}): {', '.join(str(n) for n in report['pairs_used'])}",
         f"baseline |T| = {float((rig.T ** 2).sum() ** 0.5):.3f} mm",
+        f"board height fitted up to {report['board_height_mm']:.3f} mm" if params["board_shape"] else "board taken as flat",
     ]
     lines += [f"skipped pair {item['n']}: {item['reason']}" for item in report["skipped"]]
     lines.append(f"written: {args.output}")
@@ -160,6 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subpix", action="store_true",
                    help="refine corners with cornerSubPix instead of a saddle-point fit to the detector's corners "
                         "(which measured better on worn, compressed prints, the OpenCV sample and simulated views)")
+    p.add_argument("--flat-board", dest="flat_board", action="store_true",
+                   help="take the board as flat instead of fitting the print's height (a rigid glass or metal board)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=cmd_calibrate)
 

@@ -46,6 +46,7 @@ properties:
       corner_factor: {type: number, exclusiveMinimum: 1}
       reject_factor: {type: number, exclusiveMinimum: 1}
       max_pp_offset: {type: number, exclusiveMinimum: 0, maximum: 0.5}
+      board_shape: {type: boolean}
   colour:
     type: object
     additionalProperties: false

@@ -1,0 +1,96 @@
+"""The ``tremor`` command (CONTRACT section 4): what a user sees, on good input and bad."""
+import json
+
+import numpy as np
+import pytest
+
+from tremor import cli, io
+
+
+def run(capsys, *argv):
+    """Exit code, stdout and stderr of ``tremor argv``."""
+    code = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli")
+    code = cli.main(["simulate", str(out), "--session", "S09", "--seed", "3", "--frames", "20", "--json"])
+    assert code == 0
+    return out / "S09", io.load_yaml(out / "S09" / "session.yaml")
+
+
+def test_simulate_writes_the_truth_beside_the_folder(session):
+    folder, meta = session
+    assert (folder / "left_video.avi").is_file() and (folder.parent / "S09.truth.h5").is_file()
+    assert not any(path.name.endswith(".truth.h5") for path in folder.rglob("*"))
+    assert meta["condition"] == "manual" and meta["checkerboard"]["inner_corners"] == [9, 6]
+
+
+def test_validate_passes_a_whole_folder_and_names_what_is_missing(session, capsys, tmp_path):
+    folder, _ = session
+    code, out, _ = run(capsys, "validate", folder)
+    assert code == 0 and "no problem found" in out
+    broken = tmp_path / "S09"
+    broken.mkdir()
+    (broken / "session.yaml").write_text((folder / "session.yaml").read_text())
+    code, out, _ = run(capsys, "validate", broken, "--json")
+    problems = json.loads(out)["problems"]
+    assert code == 1 and any("left_video" in str(problem) for problem in problems)
+
+
+def test_calibrate_reports_and_writes_the_rig(session, capsys, tmp_path):
+    folder, meta = session
+    board = "x".join(str(n) for n in meta["checkerboard"]["inner_corners"])
+    output = tmp_path / "calibration.h5"
+    code, out, _ = run(capsys, "calibrate", folder / "Calibration", "--board", board,
+                       "--square-mm", meta["checkerboard"]["square_mm"], "-o", output, "--json")
+    report = json.loads(out)
+    assert code == 0 and set(report) == {"rms_px", "pairs_used", "skipped"}
+    assert report["rms_px"] < 0.5 and len(report["pairs_used"]) >= 10
+    assert all(set(item) == {"n", "reason"} for item in report["skipped"])
+    data, attrs = io.read_h5(output)
+    assert data["K_left"].shape == (3, 3) and attrs["rms_px"] == pytest.approx(report["rms_px"])
+    assert attrs["board_height_mm"] < 0.01  # the simulated board is flat
+
+
+def test_calibrate_with_the_wrong_board_says_so(session, capsys, tmp_path):
+    folder, meta = session
+    code, out, err = run(capsys, "calibrate", folder / "Calibration", "--board", "7x5", "--square-mm", 1.5,
+                         "-o", tmp_path / "calibration.h5")
+    assert code == 1 and out == "" and err.startswith(f"tremor calibrate: {folder / 'Calibration'}: ")
+    assert "has 7x5 inner corners (checkerboard.inner_corners in session.yaml, --board" in err
+    assert "Traceback" not in err and err.count("partial board") == 1  # one line per reason, not per pair
+    assert not (tmp_path / "calibration.h5").exists()
+    with pytest.raises(SystemExit):
+        cli.main(["calibrate", str(folder / "Calibration"), "--board", "nine-by-six", "--square-mm", "1.5"])
+    assert "COLSxROWS" in capsys.readouterr().err
+
+
+def test_detect_lists_the_blobs_of_an_annotated_image(session, capsys):
+    folder, meta = session
+    image = sorted((folder / "Color_Markers" / "Background" / "images").iterdir())[0]
+    code, out, _ = run(capsys, "detect", folder / "Color_Markers", "--kind", "background", image, "--json")
+    found = json.loads(out)["images"]
+    assert code == 0 and len(found) == 1 and found[0]["path"] == str(image)
+    assert abs(len(found[0]["blobs"]) - meta["background"]["marker_count"]) <= 1
+    assert all(set(blob) == {"x", "y", "area", "score"} for blob in found[0]["blobs"])
+    code, out, _ = run(capsys, "detect", folder / "Color_Markers", "--kind", "background", image)
+    assert code == 0 and "background marker(s)" in out
+
+
+def test_spectrum_of_a_csv_and_what_it_needs(capsys, tmp_path):
+    t = np.arange(300) / 30.0
+    trajectory = tmp_path / "mocap.csv"
+    rows = [f"{0.1 * np.sin(2 * np.pi * 7 * s):.6f},0,0" for s in t]
+    trajectory.write_text("x,y,z\n" + "\n".join(rows) + "\n")
+    code, out, _ = run(capsys, "spectrum", trajectory, "--fps", 30, "--json")
+    result = json.loads(out)
+    assert code == 0 and result["peak_freq_hz"] == pytest.approx(7.0, abs=0.1)
+    assert result["peak_amplitude_mm"] == pytest.approx(0.1, rel=0.02) and result["band_hz"] == [4.0, 12.0]
+    code, out, err = run(capsys, "spectrum", trajectory)
+    assert code == 1 and "--fps" in err and str(trajectory) in err
+    code, _, err = run(capsys, "spectrum", tmp_path / "missing.csv", "--fps", 30)
+    assert code == 1 and "missing.csv" in err
