@@ -74,16 +74,21 @@ def _stereo_pose_rms(rig, board, left_px, right_px):
     return float(np.sqrt(2 * np.mean(fit.fun ** 2)))
 
 
+def _lab_sets(lab_detections, rig, report):
+    """The lab views the calibration used, their right cameras' numbering and their stereo sets."""
+    views = [v for v in lab_detections["views"] if v["n"] in report["pairs_used"]]
+    cameras = {"left": (rig.K_left, rig.dist_left), "right": (rig.K_right, rig.dist_right)}
+    numbering = calibration.match_numbering(views, cameras, (11, 11), LAB_SQUARE_MM, image_size=rig.image_size)
+    return views, numbering, calibration._stereo_sets(views, numbering, LAB_SQUARE_MM)
+
+
 def test_lab_board_shape_predicts_held_out_views(lab_detections, lab_calibration):
     # The shape fitted on two thirds of the pairs must fit the other third better than a flat board does, so
     # it is the print's, not the views' noise. A held-out view is placed on the board by its best of the
     # board's symmetries and offsets (measured 1.345 px flat, 1.130 px shaped, every pair better by 0.14 px or
     # more; 1.39 and 1.19 px leaving out one pair at a time).
     rig, report = lab_calibration
-    views = [v for v in lab_detections["views"] if v["n"] in report["pairs_used"]]
-    cameras = {"left": (rig.K_left, rig.dist_left), "right": (rig.K_right, rig.dist_right)}
-    numbering = calibration.match_numbering(views, cameras, (11, 11), LAB_SQUARE_MM, image_size=rig.image_size)
-    sets = calibration._stereo_sets(views, numbering, LAB_SQUARE_MM)
+    _, _, sets = _lab_sets(lab_detections, rig, report)
     flags = calibration.CAMERA_MODELS[report["model"]]
     fold_of = np.arange(len(sets)) % 3
     flat, shaped = [], []
@@ -116,10 +121,7 @@ def test_lab_board_shape_predicts_held_out_views(lab_detections, lab_calibration
 @pytest.fixture(scope="module")
 def lab_held_out_edge_errors(lab_detections, lab_calibration):
     rig, report = lab_calibration
-    views = [v for v in lab_detections["views"] if v["n"] in report["pairs_used"]]
-    cameras = {"left": (rig.K_left, rig.dist_left), "right": (rig.K_right, rig.dist_right)}
-    numbering = calibration.match_numbering(views, cameras, (11, 11), LAB_SQUARE_MM, image_size=rig.image_size)
-    sets = calibration._stereo_sets(views, numbering, LAB_SQUARE_MM)
+    views, numbering, sets = _lab_sets(lab_detections, rig, report)
     errors = []
     for k, (view, right_xy) in enumerate(zip(views, numbering)):
         # The chosen model, warm-started from the full calibration, refitted without this pair.
