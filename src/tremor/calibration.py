@@ -614,6 +614,11 @@ def _mono(sets, side, image_size, flags, guess=None):
     return K, dist.ravel()
 
 
+# The board shape alternates with the rig until a round lowers the RMS by less than this fraction.
+_SHAPE_TOLERANCE = 1e-3
+_SHAPE_ROUNDS = 5
+
+
 def _stereo_calibrate(sets, image_size, flags, guess, heights=None, mono=True):
     """Mono (unless not ``mono``) then joint stereo calibration; returns (rig, rms, per-view (n, 2) RMS px, board poses).
 
@@ -684,11 +689,6 @@ def _calibrate(sets, image_size, flags, poses=False, guess: StereoRig | None = N
             points[:, 2] = shape.heights(k, points[:, :2])
         boards.append(points)
     return rig, rms, per_view, board_poses, boards
-
-
-# The board shape alternates with the rig until a round lowers the RMS by less than this fraction.
-_SHAPE_TOLERANCE = 1e-3
-_SHAPE_ROUNDS = 5
 
 
 def _height_terms(xy: np.ndarray, centre: np.ndarray, half: float) -> np.ndarray:
