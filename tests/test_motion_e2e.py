@@ -46,10 +46,10 @@ STATIC_FLOOR_FAILS = (
     "and on noise-free renders MJPG alone left facing dots 0.034-0.041 px (0.021 uncompressed)")
 
 
-def _rendered(out, name, n_frames, **scene):
+def _rendered(out, name, n_frames, seed=SEED, **scene):
     """A rendered session through colour models, detection, 3D points and motion compensation (true cameras);
     its instrument annotations."""
-    session_dir, truth_path = simulate.simulate_session(out, name, seed=SEED, n_frames=n_frames, **scene)
+    session_dir, truth_path = simulate.simulate_session(out, name, seed=seed, n_frames=n_frames, **scene)
     truth, _ = io.read_h5(truth_path)
     rig = StereoRig.from_h5(truth_path)
     models = colour.fit_marker_models(session_dir / "Color_Markers")
@@ -105,6 +105,16 @@ def crossing_session(tmp_path_factory):
     T = motion["T_to_first"]
     model, track = _run_tool(rig, points, N_FRAMES, truth["tool_markers_body"].shape[0], T, annotated)
     return {"truth": truth, "points": points, "track": track, "path": tool.trajectory(track, T, FPS)}
+
+
+@pytest.fixture(scope="module")
+def pairs_crossing_session(tmp_path_factory):
+    """As ``crossing_session`` on seed 2: the first instrument shows mostly two of its four dots, the second three."""
+    truth, rig, points, motion, annotated = _rendered(tmp_path_factory.mktemp("pairs"), "pairs", N_FRAMES, seed=2,
+                                                      second_instrument=True, second_tip_mm=(2.0, -2.0, -3.0))
+    T = motion["T_to_first"]
+    model, track = _run_tool(rig, points, N_FRAMES, truth["tool_markers_body"].shape[0], T, annotated)
+    return {"truth": truth, "points": points, "model": model, "track": track, "path": tool.trajectory(track, T, FPS)}
 
 
 def _working_area_errors(truth, T):
@@ -250,6 +260,22 @@ def test_a_second_instrument_among_the_dots_does_not_pull_the_fit(crossing_sessi
     assert not foreign.any()
     assert near <= 2 * far
     assert tracked[needed].mean() >= 0.95
+
+
+def test_the_annotated_instrument_is_modelled_not_the_more_rigid_one(pairs_crossing_session):
+    # The second instrument's three dots form the session's only rigid group of tracks; the annotated instrument's
+    # tracks, cut short where the other hides them, form none. The model must still be the annotated one's.
+    truth, points, model, track, path = (pairs_crossing_session[k] for k in ("truth", "points", "model", "track", "path"))
+    xyz, frame = tool._check_points(points["tool_xyz"], points["tool_frame"], N_FRAMES)
+    own = np.linalg.norm(truth["tool_markers_camera"][frame] - xyz[:, None], axis=2).min(1)
+    other = np.linalg.norm(truth["second_tool_markers_camera"][frame] - xyz[:, None], axis=2).min(1)
+    matched = track["marker_index"] >= 0
+    needed = _two_markers_visible(truth)
+    print(f"\nmodel of {len(model)} markers; matched {matched.sum()} points, {(matched & (other < own)).sum()} of "
+          f"them the other instrument's; tracked {path['tracked'][needed].mean():.3f} of {needed.sum()} frames with "
+          ">= 2 markers visible")
+    assert len(model) >= 2 and matched.sum() >= 20
+    assert not (matched & (other < own)).any()
 
 
 def _static_floor(static_session):

@@ -691,9 +691,11 @@ def learn_tool_model(
     tool_px_left, tool_px_right : (k, 2) ndarray, optional
     annotated : sequence of (frame, (h, w) bool ndarray)
         The instrument's annotated frames (``Color_Markers/Tool``: frame
-        number and marker mask, from either camera). With the pixels given,
-        the rigid bodies with a point on a mask are the candidates, when
-        there are any.
+        number and marker mask, from either camera). With the pixels given
+        and a point on a mask, only the rigid bodies with points on a mask
+        are candidates, the one with most of them first; when none of the
+        tracks on a mask is in a rigid group, the longest of them with the
+        tracks rigid beside it over ``min_overlap // 2`` frames is one.
 
     Returns
     -------
@@ -711,13 +713,30 @@ def learn_tool_model(
     point_group = labels[track] if len(track) else np.zeros(0, dtype=int)
     on_mask = (_on_annotation(tool_frame, tool_px_left, tool_px_right, annotated)
                if tool_px_left is not None else np.zeros(len(tool_frame), bool))
-    best, best_score = None, (False, 0)
+    sizes = np.bincount(labels[labels >= 0]) if (labels >= 0).any() else np.zeros(0, int)
+    if on_mask.any() and not any(sizes[g] >= 2 for g in np.unique(point_group[on_mask & (point_group >= 0)])):
+        # The annotated instrument's tracks make no rigid group (its dots seen mostly in pairs, their tracks cut
+        # short where another instrument hides them): the longest of them, with the tracks rigid beside it over a
+        # shorter overlap, is its group, so that the other instrument's is not taken for it.
+        marked = sorted(np.unique(track[on_mask]).tolist(), key=lambda t: -int((track == t).sum()))
+        for t in marked:
+            beside = _rigid_beside(tool_xyz, tool_frame, track, [c for c in range(len(labels)) if c != t], [t],
+                                   min_overlap=min_overlap // 2, rigid_tol_mm=rigid_tol_mm)
+            if beside:
+                labels[[t, *beside]] = labels.max() + 1
+                point_group = labels[track]
+                break
+    best, best_score = None, (0, 0)
     for group in np.unique(labels[labels >= 0]):
         members = np.flatnonzero(labels == group)
         if len(members) < 2:
             continue
         in_group = point_group == group
-        score = (bool(on_mask[in_group].any()), int(in_group.sum()))
+        # With annotations, only a body with points on them: another instrument crossing the annotated one may
+        # have a few there too, so the most such points wins.
+        score = (int(on_mask[in_group].sum()), int(in_group.sum()))
+        if on_mask.any() and score[0] == 0:
+            continue
         if score > best_score:
             best, best_score = group, score
     if best is None:
