@@ -29,6 +29,14 @@ def test_simulate_writes_the_truth_beside_the_folder(session):
     assert meta["condition"] == "manual" and meta["checkerboard"]["inner_corners"] == [9, 6]
 
 
+def test_simulate_will_not_render_over_a_session(session, capsys):
+    folder, _ = session
+    before = {p: p.stat().st_mtime_ns for p in folder.rglob("*")}
+    code, out, err = run(capsys, "simulate", folder.parent, "--session", "S09", "--seed", "4", "--frames", "20")
+    assert code == 1 and out == "" and f"{folder} exists and is not empty" in err
+    assert {p: p.stat().st_mtime_ns for p in folder.rglob("*")} == before
+
+
 def test_validate_passes_a_whole_folder_and_names_what_is_missing(session, capsys, tmp_path):
     folder, _ = session
     code, out, _ = run(capsys, "validate", folder)

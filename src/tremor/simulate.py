@@ -1285,6 +1285,11 @@ def simulate_session(out_dir, session: str, *, condition: str = "manual", subjec
     Returns
     -------
     session_dir, truth_path : Path
+
+    Raises
+    ------
+    io.InputError
+        For an impossible scene, or a session folder that exists and is not empty.
     """
     scene = scene_for(condition, seed, subject=subject, n_frames=int(n_frames), fps=float(fps),
                       image_size=tuple(int(v) for v in image_size), **overrides)
@@ -1296,6 +1301,9 @@ def simulate_session(out_dir, session: str, *, condition: str = "manual", subjec
             f"{scene.image_size}, {scene.n_background_markers}, {scene.n_tool_markers}, {scene.n_calibration_views})")
     out_dir = Path(out_dir)
     session_dir = out_dir / session
+    if session_dir.is_dir() and any(session_dir.iterdir()):
+        # Rendering over an earlier session would leave its annotated frames beside the new ones.
+        raise io.InputError(f"{session_dir} exists and is not empty; remove it or choose another session name")
     session_dir.mkdir(parents=True, exist_ok=True)
     renderer = Renderer(scene)
     rig = renderer.rig
