@@ -1,12 +1,13 @@
 """Throughput of the whole per-frame stage against plain decoding, one core, 640x480.
 
-Run: ``/work/venv/bin/python benchmarks/bench_detection.py [--frames N] [--session-dir DIR]``
+Run: ``/work/venv/bin/python benchmarks/bench_detection.py [--frames N] [--session-dir DIR] [--rounds R]``
 
-In one run, decodes both videos of a stereo pair once plainly and once
-through the whole per-frame stage: decoding, both colour models' lookup,
-blob detection in both cameras (:func:`detection.detect_video`), then
-matching, template fit and triangulation (:func:`background.locate_markers`
-with the truth rig). Prints both as stereo pairs per second and their ratio
+In one run, decodes both videos of a stereo pair plainly and through the
+whole per-frame stage, in turn for ``--rounds`` rounds (the fastest of each
+kept): decoding, both colour models' lookup, blob detection in both cameras
+(:func:`detection.detect_video`), then matching, template fit and
+triangulation (:func:`background.locate_markers` with the truth rig).
+Prints both as stereo pairs per second and their ratio
 (issue 3 asks for >= 0.40). Also times single detector steps on the same
 frames (HSV and lookup at full resolution, MSER on the full-resolution
 posterior, connected components at full resolution), which is why
@@ -77,6 +78,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--session-dir", type=Path)
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="rounds of both measurements; the fastest of each is kept")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         if args.session_dir:
@@ -94,27 +97,36 @@ def main() -> None:
         fit_seconds = time.perf_counter() - began
         n_frames = min(args.frames, io.video_info(left)["n_frames"])
         info = io.video_info(left)
-        print(f"source: {session_dir}; {n_frames} frames of {info['width']}x{info['height']}, one thread")
+        print(f"source: {session_dir}; {n_frames} frames of {info['width']}x{info['height']}, one thread, "
+              f"fastest of {args.rounds} rounds")
         print(f"colour models fit once: {fit_seconds:.1f} s (not per frame)")
-        decode_rate = plain_decode(left, right, n_frames)
-        began = time.perf_counter()
-        result = detection.detect_video(left, right, models, stop=n_frames)
-        detected = time.perf_counter()
-        points = background.locate_markers(rig, result, marker_count)
-        located = time.perf_counter()
-        # Again with the template known: what is left is the per-frame part
-        # (template fit, matching, triangulation), without the one-off template.
-        background.locate_markers(rig, result, marker_count, template=points["background_template"])
-        refitted = time.perf_counter()
-        stage_rate = n_frames / (located - began)
-        steady_rate = n_frames / (detected - began + refitted - located)
+        # Each measured in every round, the fastest kept: on a shared machine
+        # the others' load only ever adds time, and it comes and goes.
+        decode_rate, stage_seconds, detect_seconds, steady_seconds, locate_seconds = 0.0, np.inf, np.inf, np.inf, np.inf
+        for _ in range(args.rounds):
+            decode_rate = max(decode_rate, plain_decode(left, right, n_frames))
+            began = time.perf_counter()
+            result = detection.detect_video(left, right, models, stop=n_frames)
+            detected = time.perf_counter()
+            points = background.locate_markers(rig, result, marker_count)
+            located = time.perf_counter()
+            # Again with the template known: what is left is the per-frame part
+            # (template fit, matching, triangulation), without the one-off template.
+            background.locate_markers(rig, result, marker_count, template=points["background_template"])
+            refitted = time.perf_counter()
+            stage_seconds = min(stage_seconds, located - began)
+            detect_seconds = min(detect_seconds, detected - began)
+            locate_seconds = min(locate_seconds, located - detected)
+            steady_seconds = min(steady_seconds, detected - began + refitted - located)
+        stage_rate = n_frames / stage_seconds
+        steady_rate = n_frames / steady_seconds
         print(f"plain decoding:                  {decode_rate:7.1f} pairs/s")
         print(f"whole per-frame stage:           {stage_rate:7.1f} pairs/s")
         print(f"ratio:                           {stage_rate / decode_rate:7.2f}")
-        print(f"  decoding + detection:          {1000 * (detected - began) / n_frames:6.2f} ms/pair "
-              f"(detection alone {1000 * (detected - began) / n_frames - 1000 / decode_rate:.2f})")
-        print(f"  matching, template, triangulation: {1000 * (located - detected) / n_frames:6.2f} ms/pair, of which "
-              f"building the template {located - detected - (refitted - located):.2f} s once")
+        print(f"  decoding + detection:          {1000 * detect_seconds / n_frames:6.2f} ms/pair "
+              f"(detection alone {1000 * detect_seconds / n_frames - 1000 / decode_rate:.2f})")
+        print(f"  matching, template, triangulation: {1000 * locate_seconds / n_frames:6.2f} ms/pair, of which "
+              f"building the template {stage_seconds - steady_seconds:.2f} s once")
         print(f"ratio without the one-off template build: {steady_rate / decode_rate:.2f} "
               f"(what a long session tends to)")
         for camera in detection.CAMERAS:

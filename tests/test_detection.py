@@ -350,3 +350,37 @@ def test_a_shaded_shaft_beside_tissue_does_not_pull_the_centre():
         assert len(found) == len(centres), name
         errors[name] = np.linalg.norm(found[None] - centres[:, None], axis=2).min(axis=1)
     assert errors["no floor"].max() > 0.15 and errors["default"].max() < 0.15, errors
+
+
+def test_coarse_bits_are_the_thresholded_posteriors(models):
+    """One lookup of both models' bits gives what thresholding each model's coarse posterior gives."""
+    image, _, _ = scene()
+    image[:40] //= 4  # dark rows: the models' value limits
+    listed = list(models.values())
+    for threshold in (0.3, 0.0, -0.1):  # below 0 the bits cannot hold it: the posteriors are thresholded
+        expected = [coarse > threshold for coarse in detection.coarse_probability(listed, image, 2)]
+        found = detection._coarse_binaries(listed, image, 2, threshold)
+        assert any(e.any() for e in expected)
+        for e, f in zip(expected, found):
+            np.testing.assert_array_equal(f > 0, e)
+
+
+@pytest.mark.parametrize("shift", [0, 8])
+def test_a_windows_own_blob_is_its_component_in_the_whole_image(shift):
+    """Labelling the coarse windows alone finds each blob's component of the image; a window that cuts
+    its box (shifted here) falls back to labelling the image."""
+    rng = np.random.default_rng(5)
+    binary = cv2.dilate((rng.random((60, 90)) > 0.97).astype(np.uint8), np.ones((3, 2), np.uint8))
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    boxes = np.array([cv2.boundingRect(c) for c in contours])
+    starts = np.array([c[0, 0] for c in contours])
+    cells = int(boxes[:, 2:].max()) + 6
+    bx = np.clip(boxes[:, 0] + boxes[:, 2] // 2 - cells // 2 + shift, 0, 90 - cells)
+    by = np.clip(boxes[:, 1] + boxes[:, 3] // 2 - cells // 2, 0, 60 - cells)
+    own = detection._owned([binary], np.zeros(len(boxes), int), boxes, starts, bx, by, cells)
+    _, labels = cv2.connectedComponents(binary, connectivity=8)
+    span = np.arange(cells)
+    blocks = labels[by[:, None, None] + span[None, :, None], bx[:, None, None] + span[None, None, :]]
+    expected = blocks == labels[starts[:, 1], starts[:, 0]][:, None, None]
+    assert len(boxes) > 20 and expected.sum(axis=(1, 2)).min() > 0
+    np.testing.assert_array_equal(own, expected)

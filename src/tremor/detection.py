@@ -11,7 +11,12 @@ buys no accuracy. A frame pair's ~40 windows, of both cameras and both kinds,
 are measured together (:func:`detect_many`): on windows this small the cost
 is mostly per call, and one call for all four instead of one each took the
 detection of a pair from 6.5 to 5.2 ms (``benchmarks/bench_detection.py``'s
-frames, one thread, best of five rounds in one run).
+frames, one thread, best of five rounds in one run). On the same frames,
+with the windows laid side by side for OpenCV (its filters pay per image
+row), both kinds' coarse candidates from one table lookup, the coarse
+windows labelled instead of the whole coarse images, and per-window values
+broadcast over flat windows, it went from 5.3-6.4 to 3.7-4.4 ms (a loaded
+machine; the same blobs, centres within 5e-7 px).
 
 The centre is the centroid of each pixel's marker coverage, unmixed from its
 colour, not of its posterior: the posterior of a mixed edge pixel depends on
@@ -46,6 +51,7 @@ ellipses on grey, 0.070 px largest error against 0.045 without.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -68,23 +74,29 @@ def _empty_blobs() -> dict[str, np.ndarray]:
     return {name: np.zeros(0) for name in BLOB_FIELDS}
 
 
+@functools.lru_cache(maxsize=8)
+def _moment_basis(size: int) -> np.ndarray:
+    """(size * size, 6) columns 1, x, y, x², y², xy of a patch's pixels, from its middle pixel ``size // 2``."""
+    span = np.arange(size, dtype=float) - size // 2
+    x, y = np.tile(span, size), np.repeat(span, size)
+    return np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], axis=1)
+
+
 def _patch_moments(weights: np.ndarray, x0: np.ndarray, y0: np.ndarray) -> tuple[np.ndarray, ...]:
     """Zeroth, first and central second moments of each (n, P, P) patch whose corner pixel is (x0, y0).
 
-    Sums over the patch are products with the pixel coordinates (row and
-    column sums, then small matrix products): a few passes over the
-    patches instead of one per moment.
+    All sums are one matrix product with the pixel coordinates' powers
+    (:func:`_moment_basis`), taken from the patch's middle so that they stay small.
     """
-    span = np.arange(weights.shape[1], dtype=float)
-    m0 = weights.sum(axis=(1, 2), dtype=float)
+    n, size = weights.shape[:2]
+    sums = weights.reshape(n, -1).astype(float) @ _moment_basis(size)
+    m0 = sums[:, 0]
     safe = np.where(m0 > 0, m0, 1)
-    by_column = weights.sum(axis=1, dtype=float)
-    by_row = weights.sum(axis=2, dtype=float)
-    mx, my = by_column @ span / safe, by_row @ span / safe
-    cxx = by_column @ span**2 / safe - mx**2
-    cyy = by_row @ span**2 / safe - my**2
-    cxy = (weights @ span) @ span / safe - mx * my
-    return m0, x0 + mx, y0 + my, cxx, cyy, cxy
+    mx, my = sums[:, 1] / safe, sums[:, 2] / safe
+    cxx = sums[:, 3] / safe - mx**2
+    cyy = sums[:, 4] / safe - my**2
+    cxy = sums[:, 5] / safe - mx * my
+    return m0, x0 + size // 2 + mx, y0 + size // 2 + my, cxx, cyy, cxy
 
 
 def _strongest_component(candidate: np.ndarray, seed: np.ndarray) -> np.ndarray:
@@ -93,41 +105,64 @@ def _strongest_component(candidate: np.ndarray, seed: np.ndarray) -> np.ndarray:
     Colour fringes (JPEG chroma subsampling) leave specks next to a marker
     that would bias its shape and centre, and split a marker into stripes at
     a single threshold: growing from the seeds into the weaker candidate
-    pixels rejoins them. The windows are labelled in one call, stacked with
-    an empty row between them so that no component spans two.
+    pixels rejoins them. The windows are labelled in one call, side by side
+    with an empty column between them (:func:`_side_by_side`) so that no
+    component spans two.
     """
     n, size = candidate.shape[:2]
-    stacked = np.zeros((n, size + 1, size), np.uint8)
-    stacked[:, :size] = candidate
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(stacked.reshape(-1, size), connectivity=8)
+    side = _side_by_side(candidate.view(np.uint8), 1)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(side, connectivity=8)
     if count < 2:
         return np.zeros(candidate.shape, bool)
-    labels = labels.reshape(n, size + 1, size)[:, :size]
+    labels = _unside(labels, n, 1)
     seeds = np.bincount(labels[seed & candidate], minlength=count)[1:]
-    window = stats[1:, cv2.CC_STAT_TOP] // (size + 1)
+    window = stats[1:, cv2.CC_STAT_LEFT] // (size + 1)
     order = np.lexsort((-seeds, window))
     first = order[np.r_[True, window[order][1:] != window[order][:-1]]]
     best = np.zeros(n, np.int64)
     best[window[first]] = np.where(seeds[first] > 0, first + 1, 0)
-    return (labels == best[:, None, None]) & (best[:, None, None] > 0)
+    return ((labels.reshape(n, -1) == best[:, None]) & (best[:, None] > 0)).reshape(candidate.shape)
 
 
-def _stacked(windows: np.ndarray, gap: int) -> np.ndarray:
-    """(n, P, P, ...) windows as one (n * (P + gap), P, ...) image, ``gap`` zero rows after each."""
+def _side_by_side(windows: np.ndarray, gap: int) -> np.ndarray:
+    """(n, P, P[, k]) windows as one (P, n * (P + gap)[, k]) image, side by side, ``gap`` zero columns after each.
+
+    OpenCV's filters pay per image row: on windows stacked one above the
+    other (P columns) that cost is most of a 3x3 dilation's (67 against
+    7.5 us on 35 windows of 29 px).
+    """
     n, size = windows.shape[:2]
-    stacked = np.zeros((n, size + gap) + windows.shape[2:], windows.dtype)
-    stacked[:, :size] = windows
-    return stacked.reshape((n * (size + gap),) + windows.shape[2:])
+    channels = windows.shape[3:]
+    image = np.zeros((size, n, size + gap) + channels, windows.dtype)
+    image[:, :, :size] = windows.transpose(1, 0, 2, *range(3, windows.ndim))
+    return image.reshape((size, n * (size + gap)) + channels)
+
+
+def _unside(image: np.ndarray, n: int, gap: int) -> np.ndarray:
+    """The (n, P, P) windows of a :func:`_side_by_side` image."""
+    size = image.shape[0]
+    return np.ascontiguousarray(image.reshape(size, n, size + gap)[:, :, :size].transpose(1, 0, 2))
+
+
+def _by_window(image: np.ndarray, n: int) -> np.ndarray:
+    """(n,) float32 sums over each window of a :func:`_side_by_side` image."""
+    return image.sum(axis=0, dtype=np.float32).reshape(n, -1).sum(axis=1)
+
+
+def _dilated(mask: np.ndarray, width: int) -> np.ndarray:
+    """Dilation of each (n, P, P) bool window by a ``width`` x ``width`` square, not beyond the window."""
+    gap = width // 2
+    grown = cv2.dilate(_side_by_side(mask.view(np.uint8), gap), np.ones((width, width), np.uint8))
+    return _unside(grown, len(mask), gap).view(bool)
 
 
 def _box_sums(windows: np.ndarray) -> np.ndarray:
-    """Sum over the 3x3 neighbourhood of each pixel of (n, P, P[, k]) float32 windows, zero beyond each window."""
-    n, size = windows.shape[:2]
-    sums = cv2.boxFilter(_stacked(windows, 1), -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    return sums.reshape((n, size + 1) + windows.shape[2:])[:, :size]
+    """Sum over the 3x3 neighbourhood of each pixel of (n, P, P) float32 windows, zero beyond each window."""
+    sums = cv2.boxFilter(_side_by_side(windows, 1), -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    return _unside(sums, len(windows), 1)
 
 
-def _local_background(planes: list[np.ndarray], known: np.ndarray, steps: int) -> list[np.ndarray]:
+def _local_background(planes: list[np.ndarray], known: np.ndarray, n: int, steps: int) -> list[np.ndarray]:
     """Each pixel's background colour: the mean over its nearest ``known`` pixels, spread ``steps`` rings inwards.
 
     Pixels further than ``steps`` from any known pixel (the blob itself,
@@ -136,38 +171,37 @@ def _local_background(planes: list[np.ndarray], known: np.ndarray, steps: int) -
 
     Parameters
     ----------
-    planes : list of (n, P, P) float32
-        Colour channels.
-    known : (n, P, P) bool
-        Background pixels.
+    planes : list of (P, n * (P + 1)) float32
+        Colour channels of ``n`` windows side by side (:func:`_side_by_side`, one gap column).
+    known : (P, n * (P + 1)) bool
+        Background pixels, none in the gap columns.
+    n : int
     steps : int
 
     Returns
     -------
-    list of (n, P, P) float32
+    list of (P, n * (P + 1)) float32
         The background's channels.
     """
-    n, size = known.shape[:2]
-    # Stacked windows with a zero row between them, as the weight and the sums
-    # of colour times weight: a pixel reached at a step takes the 3x3 sums of
-    # its neighbours, so no division until the end.
-    sums = np.zeros((n, size + 1, size, 1 + len(planes)), np.float32)
-    sums[:, :size, :, 0] = known
-    for k, plane in enumerate(planes):
-        np.multiply(plane, known, out=sums[:, :size, :, 1 + k])
-    counts = np.maximum(known.reshape(n, -1).sum(axis=1, dtype=np.float32), 1)
-    means = [(sums[:, :size, :, 1 + k].reshape(n, -1).sum(axis=1) / counts)[:, None, None] for k in range(len(planes))]
-    flat = sums.reshape(n * (size + 1), size, -1)
+    size = known.shape[0]
+    # The weight and the sums of colour times weight: a pixel reached at a
+    # step takes the 3x3 sums of its neighbours, so no division until the end.
+    weight = known.astype(np.float32)
+    layers = [weight] + [plane * weight for plane in planes]
+    counts = np.maximum(_by_window(weight, n), 1)
+    means = [np.repeat(_by_window(layer, n) / counts, size + 1) for layer in layers[1:]]
+    inside = np.ones((size, n, size + 1), np.uint8)
+    inside[..., size] = 0
+    inside = inside.reshape(size, -1)
     for _ in range(steps):
-        reached = (sums[..., 0] == 0).view(np.uint8)
-        reached[:, size] = 0
-        cv2.add(flat, cv2.boxFilter(flat, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT),
-                dst=flat, mask=reached.reshape(n * (size + 1), size))
-    sums = sums[:, :size]
-    weight = sums[..., 0]
-    spread = weight > 0
-    weight = np.maximum(weight, np.float32(1e-6))
-    return [np.where(spread, sums[..., 1 + k] / weight, mean) for k, mean in enumerate(means)]
+        reached = cv2.compare(layers[0], 0, cv2.CMP_EQ) & inside
+        for layer in layers:
+            cv2.add(layer, cv2.boxFilter(layer, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT),
+                    dst=layer, mask=reached)
+    # Arithmetic, not np.where (several times slower): where nothing spread the sums are 0.
+    alone = layers[0] == 0
+    weight = np.maximum(layers[0], np.float32(1e-6))
+    return [layer / weight + mean * alone for layer, mean in zip(layers[1:], means)]
 
 
 def _block_means(planes: np.ndarray) -> np.ndarray:
@@ -180,12 +214,17 @@ def _block_means(planes: np.ndarray) -> np.ndarray:
 def _upsampled(blocks: np.ndarray) -> np.ndarray:
     """Bilinear 2x upsampling of (n, B, B) float32 values of 2x2 blocks to (n, 2B, 2B) pixels.
 
-    The windows are stacked with a zero block row between them (their edges
-    are background), so that one resize does them all.
+    One resize does all windows: side by side (OpenCV pays per image row),
+    each transposed, with a zero column after each (their edges are
+    background), so that a window's bottom edge meets zeros and its sides
+    the image's edges, as they would with the windows stacked one above the
+    other and a zero row after each.
     """
     n, count = blocks.shape[:2]
-    up = cv2.resize(_stacked(blocks, 1), (2 * count, 2 * n * (count + 1)), interpolation=cv2.INTER_LINEAR)
-    return up.reshape(n, 2 * (count + 1), 2 * count)[:, :2 * count]
+    image = np.zeros((count, n, count + 1), np.float32)
+    image[:, :, :count] = blocks.transpose(2, 0, 1)
+    up = cv2.resize(image.reshape(count, -1), (2 * n * (count + 1), 2 * count), interpolation=cv2.INTER_LINEAR)
+    return np.ascontiguousarray(up.reshape(2 * count, n, 2 * (count + 1))[:, :, :2 * count].transpose(1, 2, 0))
 
 
 def _block_detail(coverage: np.ndarray) -> np.ndarray:
@@ -213,16 +252,15 @@ def _block_detail(coverage: np.ndarray) -> np.ndarray:
     """
     n, size = coverage.shape[:2]
     means = _block_means(coverage)
-    blocks = means[:, ::2, ::2]
+    blocks = np.ascontiguousarray(means[:, ::2, ::2]).reshape(n, -1)
     # The blob's full coverage: the mean of its blocks above half the highest
     # (near 1, but the marker colour is the core's mean, edge pixels included).
-    top = blocks.reshape(n, -1).max(axis=1)[:, None, None]
-    full = blocks > 0.5 * top
-    level = ((blocks * full).reshape(n, -1).sum(axis=1)
-             / np.maximum(full.reshape(n, -1).sum(axis=1, dtype=np.float32), 1))[:, None, None]
-    level = np.maximum(level, np.float32(1e-6))
-    shape = np.clip(_upsampled(blocks / level), 0, 1)
-    return means + level * (shape - _block_means(shape))
+    full = blocks > 0.5 * blocks.max(axis=1)[:, None]
+    level = (blocks * full).sum(axis=1) / np.maximum(full.sum(axis=1, dtype=np.float32), 1)
+    level = np.maximum(level, np.float32(1e-6))[:, None]
+    shape = _upsampled((blocks / level).reshape(n, size // 2, size // 2))
+    np.minimum(np.maximum(shape, 0, out=shape), 1, out=shape)
+    return (means.reshape(n, -1) + level * (shape - _block_means(shape)).reshape(n, -1)).reshape(n, size, size)
 
 
 def _coverage(colour: np.ndarray, core: np.ndarray, background: np.ndarray, steps: int, *,
@@ -259,44 +297,54 @@ def _coverage(colour: np.ndarray, core: np.ndarray, background: np.ndarray, step
     -------
     (n, P, P) float32, >= 0 (0 on ``background``)
     """
-    n = colour.shape[0]
-    blue, green, red = (colour[..., channel].astype(np.float32) for channel in range(3))
+    n, size = colour.shape[:2]
+    # The windows side by side (:func:`_side_by_side`): OpenCV's filters are
+    # cheaper on them, and per-window values broadcast over whole rows.
+    blue, green, red = (channel.astype(np.float32) for channel in cv2.split(_side_by_side(colour, 1)))
     # Coordinates in the colour plane normal to grey (orthogonal axes, both
     # scaled by sqrt(2)): a colour's chroma, its difference from its grey level.
     planes = [blue - green, (blue + green - 2 * red) / np.float32(np.sqrt(3))]
-    counts = np.maximum(core.reshape(n, -1).sum(axis=1, dtype=np.float32), 1)
-    markers = [(plane * core).reshape(n, -1).sum(axis=1)[:, None, None] / counts[:, None, None] for plane in planes]
-    backs = _local_background(planes, background, steps)
-    along = sum((plane - back) * (marker - back) for plane, back, marker in zip(planes, backs, markers))
-    length = sum((marker - back) ** 2 for back, marker in zip(backs, markers))
-    coverage = np.where(background, np.float32(0), along / np.maximum(length, np.float32(1e-6)))
+    core = _side_by_side(core.view(np.uint8), 1)
+    counts = np.maximum(_by_window(core, n), 1)
+    markers = [np.repeat(_by_window(plane * core, n) / counts, size + 1) for plane in planes]
+    backs = _local_background(planes, _side_by_side(background.view(np.uint8), 1).view(bool), n, steps)
+    span = [marker - back for back, marker in zip(backs, markers)]
+    along = sum((plane - back) * d for plane, back, d in zip(planes, backs, span))
+    length = sum(d * d for d in span)
+    # Flat (n, P * P) windows, so that NumPy loops over whole windows, not rows.
+    unknown = ~background.reshape(n, -1)
+    coverage = _unside(along / np.maximum(length, np.float32(1e-6)), n, 1).reshape(n, -1) * unknown
+    coverage = coverage.reshape(n, size, size)
     if detail is not None and detail.any():
         coverage[detail] = _block_detail(coverage[detail])
-    return np.where(background, np.float32(0), np.maximum(coverage, 0))
+    return (np.maximum(coverage.reshape(n, -1), 0) * unknown).reshape(n, size, size)
 
 
 def _windows(image: np.ndarray, x0: np.ndarray, y0: np.ndarray, size: int) -> np.ndarray:
     """The (n, size, size, ...) windows of ``image`` from corners (x0, y0) >= 0; beyond the image, its edge repeats."""
     height, width = image.shape[:2]
     if (x0 + size <= width).all() and (y0 + size <= height).all():
-        return np.stack([image[y:y + size, x:x + size] for x, y in zip(x0, y0)])
+        # Every window of the image as a view, picked in one indexing call.
+        every = np.lib.stride_tricks.as_strided(
+            image, (height - size + 1, width - size + 1, size, size) + image.shape[2:],
+            image.strides[:2] + image.strides, writeable=False)
+        return every[y0, x0]
     span = np.arange(size)
     return image[np.minimum(y0[:, None, None] + span[None, :, None], height - 1),
                  np.minimum(x0[:, None, None] + span[None, None, :], width - 1)]
 
 
-def _candidates(model: ColourModel, coarse: np.ndarray, scale: int, coarse_threshold: float):
-    """One image's candidate blobs: coarse boxes (m, 4) (left, top, w, h), their ids in the label image, the labels.
+def _candidates(model: ColourModel, binary: np.ndarray, scale: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """One image's candidate blobs: coarse boxes (m, 4) (left, top, w, h) and a pixel (m, 2) (x, y) of each.
 
+    ``binary`` is the thresholded coarse posterior (uint8, non-zero: candidate).
     None when there is none.
     """
-    binary = (coarse > coarse_threshold).astype(np.uint8)
     # Outer contours give the boxes far cheaper than connectedComponentsWithStats
-    # (0.05 against 1 ms on 320x240); the plain labelling tells the blobs apart.
+    # (0.05 against 1 ms on 320x240).
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     if not contours:
         return None
-    _, labels = cv2.connectedComponents(binary, connectivity=8)
     boxes = np.array([cv2.boundingRect(contour) for contour in contours]).reshape(-1, 4)
     starts = np.array([contour[0, 0] for contour in contours]).reshape(-1, 2)
     _, _, w, h = boxes.T
@@ -305,7 +353,34 @@ def _candidates(model: ColourModel, coarse: np.ndarray, scale: int, coarse_thres
     keep = (w * h * scale**2 >= 0.5 * model.area_min) & (np.maximum(w, h) * scale <= longest)
     if not keep.any():
         return None
-    return boxes[keep], labels[starts[keep, 1], starts[keep, 0]], labels
+    return boxes[keep], starts[keep]
+
+
+def _owned(binaries: list[np.ndarray], job_of: np.ndarray, boxes: np.ndarray, starts: np.ndarray,
+           bx: np.ndarray, by: np.ndarray, cells: int) -> np.ndarray:
+    """Each (cells, cells) coarse window's pixels of its own candidate blob, (n, cells, cells) bool.
+
+    A window holds its blob's whole box, so the blob's 8-connected component
+    in the window alone is its component in the image: the windows are
+    labelled together, side by side (:func:`_side_by_side`), not the images. Where a
+    box is not inside its window (a coarse image larger than the image's
+    downsampled size), the images are labelled.
+    """
+    left, top, w, h = boxes.T
+    local = bool(((left >= bx) & (left + w <= bx + cells) & (top >= by) & (top + h <= by + cells)).all())
+    blocks, ids = [], []
+    for k in np.unique(job_of):
+        mine = job_of == k
+        labels = binaries[k] if local else cv2.connectedComponents(binaries[k], connectivity=8)[1]
+        blocks.append(_windows(labels, bx[mine], by[mine], cells))
+        if not local:
+            ids.append(labels[starts[mine, 1], starts[mine, 0]])
+    blocks = np.concatenate(blocks)
+    if local:
+        n = len(blocks)
+        blocks = _unside(cv2.connectedComponents(_side_by_side(blocks, 1), connectivity=8)[1], n, 1)
+        ids = [blocks[np.arange(n), starts[:, 1] - by, starts[:, 0] - bx]]
+    return blocks == np.concatenate(ids)[:, None, None]
 
 
 def detect_blobs(
@@ -421,43 +496,45 @@ def detect_many(
     if any((image.ndim == 2) != is_prob for _, image, _ in jobs):
         raise ValueError("detect_many: mix of BGR and probability images")
     scale = 1 if is_prob else downsample
-    found = []
-    for model, image, coarse in jobs:
+    binaries: list[np.ndarray] = [None] * len(jobs)
+    shared: dict[int, list[int]] = {}
+    for k, (model, image, coarse) in enumerate(jobs):
         if is_prob:
             coarse = np.asarray(image, np.float32)
         elif coarse is None:
-            coarse = coarse_probability([model], image, downsample)[0]
-        found.append(_candidates(model, coarse, scale, coarse_threshold))
+            # Jobs on one image share its colour conversion and lookup.
+            shared.setdefault(id(image), []).append(k)
+            continue
+        binaries[k] = (coarse > coarse_threshold).view(np.uint8)
+    for ks in shared.values():
+        found = _coarse_binaries([jobs[k][0] for k in ks], jobs[ks[0]][1], downsample, coarse_threshold)
+        for k, binary in zip(ks, found):
+            binaries[k] = binary
+    found = [_candidates(model, binary, scale) for (model, _, _), binary in zip(jobs, binaries)]
     present = [k for k, candidates in enumerate(found) if candidates is not None]
     results = [_empty_blobs() for _ in jobs]
     if not present:
         return results
+    boxes = np.concatenate([found[k][0] for k in present])
+    starts = np.concatenate([found[k][1] for k in present])
+    job_of = np.concatenate([np.full(len(found[k][0]), k) for k in present])
     # One window size for all blobs, so that all windows are measured in a
     # handful of whole-array operations, not a Python loop. Windows start on
-    # the coarse grid, so that each window's coarse labels are a plain block of
-    # the label image, repeated to full resolution.
-    widest = max(int(found[k][0][:, 2:].max()) for k in present)
-    cells = int(np.ceil((widest * scale + 2 * window_pad_px) / scale))
+    # the coarse grid, so that each window's coarse pixels are a plain block of
+    # the coarse image, repeated to full resolution.
+    cells = int(np.ceil((int(boxes[:, 2:].max()) * scale + 2 * window_pad_px) / scale))
     size = cells * scale
-    span, cell = np.arange(size), np.arange(cells)
-    job_of, x0s, y0s, valids, owns, windows = [], [], [], [], [], []
-    for k in present:
-        (left, top, w, h), ids, labels = found[k][0].T, found[k][1], found[k][2]
-        image = jobs[k][1]
-        height, width = image.shape[:2]
-        # Windows moved inside the image (still on the coarse grid) are plain slices.
-        x0 = np.clip((np.floor(left + w / 2 - cells / 2) * scale).astype(int), 0, max((width - size) // scale * scale, 0))
-        y0 = np.clip((np.floor(top + h / 2 - cells / 2) * scale).astype(int), 0, max((height - size) // scale * scale, 0))
-        valids.append((x0[:, None, None] + span[None, None, :] < width) & (y0[:, None, None] + span[None, :, None] < height))
-        block = labels[np.clip(y0[:, None, None] // scale + cell[None, :, None], 0, labels.shape[0] - 1),
-                       np.clip(x0[:, None, None] // scale + cell[None, None, :], 0, labels.shape[1] - 1)]
-        owns.append(block == ids[:, None, None])
-        windows.append(_windows(image, x0, y0, size))
-        job_of.append(np.full(len(x0), k))
-        x0s.append(x0)
-        y0s.append(y0)
-    job_of, x0, y0 = np.concatenate(job_of), np.concatenate(x0s), np.concatenate(y0s)
-    valid, own, pixels = np.concatenate(valids), np.concatenate(owns), np.concatenate(windows)
+    span = np.arange(size)
+    height, width = np.array([image.shape[:2] for _, image, _ in jobs])[job_of].T
+    left, top, w, h = boxes.T
+    # Windows moved inside the image (still on the coarse grid) are plain slices.
+    x0 = np.clip((np.floor(left + w / 2 - cells / 2) * scale).astype(int), 0, np.maximum((width - size) // scale * scale, 0))
+    y0 = np.clip((np.floor(top + h / 2 - cells / 2) * scale).astype(int), 0, np.maximum((height - size) // scale * scale, 0))
+    valid = ((x0[:, None, None] + span[None, None, :] < width[:, None, None])
+             & (y0[:, None, None] + span[None, :, None] < height[:, None, None]))
+    own = _owned(binaries, job_of, boxes, starts, x0 // scale, y0 // scale, cells)
+    ranges = {k: slice(*np.searchsorted(job_of, [k, k + 1])) for k in present}
+    pixels = np.concatenate([_windows(jobs[k][1], x0[ranges[k]], y0[ranges[k]], size) for k in present])
     models = [model for model, _, _ in jobs]
     limits = {name: np.array([getattr(model, name) for model in models], float)[job_of]
               for name in ("area_min", "area_max", "max_elongation", "min_fill", "value_min")}
@@ -465,29 +542,31 @@ def detect_many(
         probability = pixels.astype(np.float32)
         grow = probability
     else:
-        hsv = cv2.cvtColor(pixels.reshape(-1, size, 3), cv2.COLOR_BGR2HSV).reshape(pixels.shape)
+        hsv = cv2.cvtColor(pixels.reshape(-1, size, 3), cv2.COLOR_BGR2HSV)
+        # Too dark to be a marker: lut_lookup's rule, for all jobs' windows at once.
+        value = cv2.extractChannel(hsv, 2).reshape(len(pixels), -1)
+        dark = (value < limits["value_min"][:, None]).reshape(pixels.shape[:3])
+        hsv = hsv.reshape(pixels.shape)
         index = hsv_index(hsv)
         probability = np.empty(pixels.shape[:3], np.float32)
-        for k in present:
-            mine = job_of == k
-            probability[mine] = lut_lookup(models[k], index[mine], hsv[mine][..., 2])
+        for k, mine in ranges.items():
+            np.take(models[k].table, index[mine], out=probability[mine])
+        probability *= ~dark
         # A decoded frame's chroma is subsampled and quantised: the posterior of
         # single pixels is speckled, that of 3x3 means is not.
         grow = _box_sums(probability) / 9
-    near = cv2.dilate(own.astype(np.uint8).reshape(-1, cells), np.ones((3, 3), np.uint8)).reshape(-1, cells, cells) > 0
-    near = near.repeat(scale, axis=1).repeat(scale, axis=2)
+    near = _dilated(own, 3).repeat(scale, axis=1).repeat(scale, axis=2)
     seeds = probability > threshold
     # Growing bridges the one- or two-pixel gaps that chroma speckle leaves
     # between seeds; beyond a seed's neighbours it would creep into a faintly
     # tinted surround (a shaded holder face) and pull the centre.
-    by_seed = cv2.dilate(seeds.astype(np.uint8).reshape(-1, size), np.ones((3, 3), np.uint8)).reshape(seeds.shape) > 0
+    by_seed = _dilated(seeds, 3)
     candidate = ((grow > grow_threshold) & by_seed | seeds) & near & valid
     inside = _strongest_component(candidate, seeds)
     # Chroma subsampling blurs a marker's colour edge over about two pixels: the
     # centroid must take in all of that edge, not just the pixels next to the blob.
-    ring_kernel = np.ones((2 * centre_ring_px + 1,) * 2, np.uint8)
-    ring = (cv2.dilate(inside.astype(np.uint8).reshape(-1, size), ring_kernel).reshape(-1, size, size) > 0) & valid
-    area, _, _, sxx, syy, sxy = _patch_moments(inside.astype(np.float32), x0, y0)
+    ring = _dilated(inside, 2 * centre_ring_px + 1) & valid
+    area, _, _, sxx, syy, sxy = _patch_moments(inside, x0, y0)
     # +1/12: a pixel is a unit square, not a point; keeps 1-pixel-wide blobs finite.
     sxx, syy = sxx + 1 / 12, syy + 1 / 12
     root = np.sqrt(((sxx - syy) / 2) ** 2 + sxy**2)
@@ -495,11 +574,10 @@ def detect_many(
     elongation = np.sqrt(high / low)
     fill = area / (4 * np.pi * np.sqrt(high * low))
     if is_prob:
-        weights = np.where(ring, probability, 0)
+        weights = probability * ring
     else:
         # Background: beyond the ring and not another blob, or too dark to be a
         # marker (the instrument's shaded side next to its dots).
-        dark = hsv[..., 2] < limits["value_min"][:, None, None]
         background = valid & ((~ring & (grow <= grow_threshold)) | (ring & dark))
         # Detail inside JPEG's 2x2 chroma blocks needs the windows on them (an
         # even downsample keeps them there); a blob of a few pixels is too
@@ -507,7 +585,7 @@ def detect_many(
         aligned = size % 2 == 0 and not (x0 % 2).any() and not (y0 % 2).any()
         detail = area >= block_detail_min_px if aligned and block_detail_min_px is not None else None
         coverage = _coverage(pixels, inside & seeds, background, centre_ring_px, detail=detail)
-        weights = np.where(ring, np.maximum(coverage - np.float32(coverage_floor), 0), 0)
+        weights = np.maximum(coverage - np.float32(coverage_floor), 0) * ring
     weight, x, y, *_ = _patch_moments(weights, x0, y0)
     score = (probability * inside).sum(axis=(1, 2)) / np.maximum(area, 1)
     good = (
@@ -528,6 +606,53 @@ def coarse_probability(models: list[ColourModel], bgr: np.ndarray, downsample: i
     return [lut_lookup(model, index, hsv[..., 2]) for model in models]
 
 
+_BIT_TABLES: dict[tuple, tuple] = {}
+
+
+def _bit_tables(models: list[ColourModel], threshold: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Lookup tables giving ``lut_lookup(model_k, ...) > threshold`` as bit k of one uint8 per pixel.
+
+    Returns
+    -------
+    by_colour : (65536,) uint8
+        Per :func:`colour.hsv_index` entry, bit k set where model k's posterior is above ``threshold``.
+    by_value : (256,) uint8
+        Per HSV value, bit k set where model k does not take the pixel as too dark.
+    None when bits cannot hold it: more than 8 models, or a threshold below
+    the posterior of a dark pixel (0).
+    """
+    if len(models) > 8 or not threshold >= 0:
+        return None
+    key = (threshold,) + tuple(id(model.table) for model in models) + tuple(model.value_min for model in models)
+    cached = _BIT_TABLES.get(key)
+    # The tables are kept with the bits: an id is not reused while they live.
+    if cached is None or any(table is not model.table for table, model in zip(cached[0], models)):
+        if len(_BIT_TABLES) >= 16:
+            _BIT_TABLES.clear()
+        by_colour, by_value = np.zeros(65536, np.uint8), np.zeros(256, np.uint8)
+        for k, model in enumerate(models):
+            by_colour |= (model.table > threshold).view(np.uint8) << k
+            by_value |= (np.arange(256) >= model.value_min).view(np.uint8) << k
+        cached = _BIT_TABLES[key] = ([model.table for model in models], by_colour, by_value)
+    return cached[1], cached[2]
+
+
+def _coarse_binaries(models: list[ColourModel], bgr: np.ndarray, downsample: int, threshold: float) -> list[np.ndarray]:
+    """``coarse_probability(...) > threshold`` of each model, (h/d, w/d) uint8 (non-zero: above).
+
+    One table lookup gives all models' bits (:func:`_bit_tables`): a third of
+    the time of the models' posteriors and thresholds.
+    """
+    tables = _bit_tables(models, threshold)
+    if tables is None:
+        return [(coarse > threshold).view(np.uint8) for coarse in coarse_probability(models, bgr, downsample)]
+    small = cv2.resize(bgr, None, fx=1 / downsample, fy=1 / downsample, interpolation=cv2.INTER_AREA) if downsample > 1 else bgr
+    hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+    bits = np.take(tables[0], hsv_index(hsv))
+    bits &= cv2.LUT(cv2.extractChannel(hsv, 2), tables[1])
+    return [bits & np.uint8(1 << k) for k in range(len(models))]
+
+
 def detect_frames(
     models: Mapping[str, ColourModel], frames: list[np.ndarray], *, downsample: int = 2, **params: Any
 ) -> list[dict[str, dict[str, np.ndarray]]]:
@@ -542,8 +667,7 @@ def detect_frames(
         Per frame, marker kind to blobs as :func:`detect_blobs` returns them.
     """
     kinds = list(models)
-    jobs = [(models[kind], frame, coarse) for frame in frames
-            for kind, coarse in zip(kinds, coarse_probability([models[k] for k in kinds], frame, downsample))]
+    jobs = [(models[kind], frame, None) for frame in frames for kind in kinds]
     blobs = iter(detect_many(jobs, downsample=downsample, **params))
     return [{kind: next(blobs) for kind in kinds} for _ in frames]
 
