@@ -309,6 +309,27 @@ def test_template_from_frames_that_each_miss_markers():
         background.build_template(occluded["rig"], occluded["detections"], 14)
 
 
+def test_a_pile_seen_far_less_than_every_marker_is_left_out_with_a_warning():
+    # A pile of blobs 2.9 mm from the nearest marker, seen in 12 % of the frames beside markers seen in 57-100 %,
+    # stopped a simulated session with a second instrument held over the holder (seed 5). Only a pile seen about
+    # as often as the markers says that background.marker_count is wrong.
+    base = synthetic_session(seed=1, n_frames=100)
+    detections = {side: dict(group) for side, group in base["detections"].items() if side != "n_frames"}
+    detections["n_frames"] = base["detections"]["n_frames"]
+    stray = base["markers"][0] + np.array([2.9, 0.4, 0.0])
+    frames = np.arange(40, 52)
+    points = np.einsum("fij,j->fi", base["poses"][frames, :3, :3], stray) + base["poses"][frames, :3, 3]
+    for side in ("left", "right"):
+        group = base["detections"][side]["background"]
+        extra = _blob_group(frames, base["rig"].project(points, side))
+        detections[side]["background"] = {k: np.concatenate([group[k], extra[k]]) for k in group}
+    with pytest.warns(UserWarning, match=r"seen in 1\d% of 40 frames.* left out"):
+        template, info = background.build_template(base["rig"], detections, 15)
+    order, _ = _marker_order(template, base["markers"])
+    error = np.linalg.norm(template - base["truth"][info["reference_frame"]][order], axis=1)
+    assert len(template) == 15 and len(set(order.tolist())) == 15 and error.max() < 0.1
+
+
 def test_template_from_reference_view(session):
     """The template images' markers start the layout; the template keeps their coordinates and order."""
     view = session["truth"][0]

@@ -333,6 +333,7 @@ def build_template(
     min_spacing_mm: float = 2.5,
     min_seen_fraction: float = 0.1,
     max_unseen: int = 2,
+    stray_ratio: float = 0.5,
     kind: str = "background",
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """The background markers' 3D layout, from frames that each show some of them.
@@ -393,6 +394,11 @@ def build_template(
         Up to this many of the ``marker_count`` markers may be missing (the
         instrument can hide one for a whole session): their template rows
         are NaN, with a warning.
+    stray_ratio : float
+        A pile beyond the ``marker_count`` seen most is an error (a wrong
+        ``marker_count``) when seen in at least this fraction of as many
+        frames as the least seen marker kept; below it, it is left out with
+        a warning.
 
     Returns
     -------
@@ -474,7 +480,15 @@ def build_template(
             f"the config; most seen: "
             f"{', '.join(f'{v:.0%}' for v in fraction[:marker_count + 1])}){none_whole}; check "
             "background.marker_count or provide Color_Markers/Background/template_left.png and template_right.png")
-    if len(ranked) > marker_count and fraction[marker_count] >= min_seen_fraction:
+    stray = len(ranked) > marker_count and fraction[marker_count] >= min_seen_fraction
+    if stray and fraction[marker_count] < stray_ratio * fraction[marker_count - 1]:
+        # Seen far less often than every marker kept: a blob displaced while something half hid a marker, or
+        # a reflection, not a marker that background.marker_count leaves out.
+        warnings.warn(
+            f"detections: a pile of background blobs seen in {fraction[marker_count]:.0%} of {len(used)} frames, "
+            f"beside {marker_count} markers seen in {fraction[marker_count - 1]:.0%} or more, is left out; "
+            "check background.marker_count if the holder has more markers", stacklevel=2)
+    elif stray:
         raise io.InputError(
             f"detections: {marker_count} background markers expected (background.marker_count in session.yaml), "
             f"but over {len(used)} frames {int((fraction >= min_seen_fraction).sum())} rigidly consistent markers "
