@@ -61,6 +61,7 @@ background:
   min_markers: 3                  # fewer markers seen in both cameras: frame not fitted
   max_rms_px: 1.5                 # a fit with a larger reprojection RMS is rejected
   max_unseen: 2                   # markers of background.marker_count that may never be seen (hidden all session): NaN
+  stray_ratio: 0.5                # a pile of blobs beyond marker_count seen in fewer than this x the least seen marker's frames is left out (else an error)
 
 bundle:
   window: 500                     # frames solved together (memory only: with the shared structure fixed, frames are independent)

@@ -803,6 +803,7 @@ def locate_markers(
     track_gate_mm: float = 1.5,
     min_seen_fraction: float = 0.1,
     max_unseen: int = 2,
+    stray_ratio: float = 0.5,
     gate_px: float = 25.0,
     tight_gate_px: float = 3.0,
     reject_px: float = 1.5,
@@ -847,7 +848,7 @@ def locate_markers(
                                         max_frames=template_frames, max_epipolar_px=max_epipolar_px,
                                         tolerance_mm=tolerance_mm, depth_mm=depth_mm, depth_gate_mm=depth_gate_mm,
                                         track_gate_mm=track_gate_mm, min_seen_fraction=min_seen_fraction,
-                                        max_unseen=max_unseen)
+                                        max_unseen=max_unseen, stray_ratio=stray_ratio)
         start_pose = info["start_pose"]
     points = fit_background(rig, detections, template, gate_px=gate_px, tight_gate_px=tight_gate_px,
                             reject_px=reject_px, min_markers=min_markers, min_markers_fresh=min_markers_fresh,

@@ -81,6 +81,7 @@ properties:
       min_markers: {type: integer, minimum: 3}
       max_rms_px: {type: number, exclusiveMinimum: 0}
       max_unseen: {type: integer, minimum: 0}
+      stray_ratio: {type: number, exclusiveMinimum: 0, maximum: 1}
   bundle:
     type: object
     additionalProperties: false
