@@ -102,7 +102,7 @@ def main() -> None:
         print(f"colour models fit once: {fit_seconds:.1f} s (not per frame)")
         # Each measured in every round, the fastest kept: on a shared machine
         # the others' load only ever adds time, and it comes and goes.
-        decode_rate, stage_seconds, detect_seconds, steady_seconds, locate_seconds = 0.0, np.inf, np.inf, np.inf, np.inf
+        decode_rate, stage_seconds, detect_seconds, template_seconds, locate_seconds = 0.0, np.inf, np.inf, np.inf, np.inf
         for _ in range(args.rounds):
             decode_rate = max(decode_rate, plain_decode(left, right, n_frames))
             began = time.perf_counter()
@@ -110,23 +110,23 @@ def main() -> None:
             detected = time.perf_counter()
             points = background.locate_markers(rig, result, marker_count)
             located = time.perf_counter()
-            # Again with the template known: what is left is the per-frame part
-            # (template fit, matching, triangulation), without the one-off template.
-            background.locate_markers(rig, result, marker_count, template=points["background_template"])
-            refitted = time.perf_counter()
+            # The one-off part of locate_markers alone: the rest is per frame
+            # (template fit, matching, triangulation).
+            background.build_template(rig, result, marker_count)
+            templated = time.perf_counter()
             stage_seconds = min(stage_seconds, located - began)
             detect_seconds = min(detect_seconds, detected - began)
             locate_seconds = min(locate_seconds, located - detected)
-            steady_seconds = min(steady_seconds, detected - began + refitted - located)
+            template_seconds = min(template_seconds, templated - located)
         stage_rate = n_frames / stage_seconds
-        steady_rate = n_frames / steady_seconds
+        steady_rate = n_frames / (stage_seconds - template_seconds)
         print(f"plain decoding:                  {decode_rate:7.1f} pairs/s")
         print(f"whole per-frame stage:           {stage_rate:7.1f} pairs/s")
         print(f"ratio:                           {stage_rate / decode_rate:7.2f}")
         print(f"  decoding + detection:          {1000 * detect_seconds / n_frames:6.2f} ms/pair "
               f"(detection alone {1000 * detect_seconds / n_frames - 1000 / decode_rate:.2f})")
         print(f"  matching, template, triangulation: {1000 * locate_seconds / n_frames:6.2f} ms/pair, of which "
-              f"building the template {stage_seconds - steady_seconds:.2f} s once")
+              f"building the template {template_seconds:.2f} s once")
         print(f"ratio without the one-off template build: {steady_rate / decode_rate:.2f} "
               f"(what a long session tends to)")
         for camera in detection.CAMERAS:
