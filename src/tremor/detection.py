@@ -598,10 +598,15 @@ def detect_many(
     return results
 
 
+def _coarse_hsv(bgr: np.ndarray, downsample: int) -> np.ndarray:
+    """The frame downsampled by area averaging, in HSV."""
+    small = cv2.resize(bgr, None, fx=1 / downsample, fy=1 / downsample, interpolation=cv2.INTER_AREA) if downsample > 1 else bgr
+    return cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+
+
 def coarse_probability(models: list[ColourModel], bgr: np.ndarray, downsample: int) -> list[np.ndarray]:
     """Posterior images of a downsampled frame for several models, converting the frame once."""
-    small = cv2.resize(bgr, None, fx=1 / downsample, fy=1 / downsample, interpolation=cv2.INTER_AREA) if downsample > 1 else bgr
-    hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+    hsv = _coarse_hsv(bgr, downsample)
     index = hsv_index(hsv)
     return [lut_lookup(model, index, hsv[..., 2]) for model in models]
 
@@ -646,8 +651,7 @@ def _coarse_binaries(models: list[ColourModel], bgr: np.ndarray, downsample: int
     tables = _bit_tables(models, threshold)
     if tables is None:
         return [(coarse > threshold).view(np.uint8) for coarse in coarse_probability(models, bgr, downsample)]
-    small = cv2.resize(bgr, None, fx=1 / downsample, fy=1 / downsample, interpolation=cv2.INTER_AREA) if downsample > 1 else bgr
-    hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+    hsv = _coarse_hsv(bgr, downsample)
     bits = np.take(tables[0], hsv_index(hsv))
     bits &= cv2.LUT(cv2.extractChannel(hsv, 2), tables[1])
     return [bits & np.uint8(1 << k) for k in range(len(models))]
