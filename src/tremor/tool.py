@@ -1278,8 +1278,12 @@ def _centroid_covariance(pose, pose_covariance, centroid):
     return jacobian @ pose_covariance @ jacobian.transpose(0, 2, 1)
 
 
+# Turning faster than this, degrees per frame, is a fit gone wrong (a prediction's rate, an acquisition's turn).
+_MAX_TURN_DEG = 5.0
+
+
 def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, links, *, gate_mm, inlier_mm, turn_count=8,
-            max_turn_deg=5.0):
+            max_turn_deg=_MAX_TURN_DEG):
     """Frame-to-frame tracking from ``start_frame`` (``start_pose`` its prediction, None: acquired), then backwards.
 
     Each prediction is the last tracked pose (or the last prediction that a
@@ -1361,7 +1365,7 @@ def _follow(model, tool_xyz, by_frame, motion, start_frame, start_pose, links, *
     return pose, used, marker_index, residual
 
 
-def _turn_rate(turned, frame, last, *, reach=20, max_deg=5.0):
+def _turn_rate(turned, frame, last, *, reach=20, max_deg=_MAX_TURN_DEG):
     """Angular velocity (rotation vector per frame, frame 0's coordinates) of recent frames of three or more markers.
 
     A straight line in time through the rotations ``turned`` ((frame,
