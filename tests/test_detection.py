@@ -225,6 +225,19 @@ def test_simulated_tool_centre_error(simulated):
         assert simulated[key][2] <= 0.15, (key, simulated)
 
 
+def test_a_large_blob_elsewhere_leaves_the_other_blobs_as_they_were(models):
+    """Windows come in two sizes: one smeared marker does not widen every window of the frame pair."""
+    left, right = scene()[0], scene((3.4, -2.2), seed=1)[0]
+    smeared = right.copy()
+    cv2.ellipse(smeared, (250, 200), (19, 10), 20, 0, 360, GREEN, -1)
+    plain = detection.detect_frames(models, [left, right])
+    beside = detection.detect_frames(models, [left, smeared])
+    assert len(beside[1]["tool"]["x"]) == len(plain[1]["tool"]["x"]) + 1, "the smeared marker is no blob"
+    for kind in models:
+        for name in detection.BLOB_FIELDS:
+            np.testing.assert_array_equal(beside[0][kind][name], plain[0][kind][name], err_msg=f"{kind} {name}")
+
+
 def green_discs_on(image, centres, radius=6.0, supersample=8):
     """Green discs drawn by area coverage on a (h, w, 3) image, blurred like a lens; uint8."""
     height, width = image.shape[:2]

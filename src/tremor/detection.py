@@ -16,7 +16,13 @@ with the windows laid side by side for OpenCV (its filters pay per image
 row), both kinds' coarse candidates from one table lookup, the coarse
 windows labelled instead of the whole coarse images, and per-window values
 broadcast over flat windows, it went from 5.3-6.4 to 3.7-4.4 ms (a loaded
-machine; the same blobs, centres within 5e-7 px).
+machine; the same blobs, centres within 5e-7 px). On the demo's S01_manual
+(4 tool blobs a frame, and in a third of the pairs one blob 11-23 coarse
+pixels wide that made every window its size) windows in two sizes
+(:func:`_size_classes`), the windows' HSV conversion as one row and
+labelling without stats took it from 4.7-4.9 to 4.0-4.3 ms (best of five,
+one run each; tool centres against the truth 0.087/0.098 -> 0.085/0.097 px
+median, left/right, background unchanged).
 
 The centre is the centroid of each pixel's marker coverage, unmixed from its
 colour, not of its posterior: the posterior of a mixed edge pixel depends on
@@ -67,6 +73,9 @@ from tremor.colour import ColourModel, fit_colour_model, hsv_index, load_annotat
 log = logging.getLogger(__name__)
 
 BLOB_FIELDS = ("x", "y", "area", "score")
+# A window pass's fixed cost in coarse cells' worth of window (see _size_classes):
+# on a demo frame pair 0.59 ms a pass plus 0.18 us a cell, one thread.
+_PASS_OVERHEAD_CELLS = 3200
 CAMERAS = ("left", "right")
 
 
@@ -110,18 +119,23 @@ def _strongest_component(candidate: np.ndarray, seed: np.ndarray) -> np.ndarray:
     component spans two.
     """
     n, size = candidate.shape[:2]
-    side = _side_by_side(candidate.view(np.uint8), 1)
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(side, connectivity=8)
+    # Without stats: connectedComponentsWithStats costs four times as much here,
+    # and a component's window is known from its seed pixels.
+    count, labels = cv2.connectedComponents(_side_by_side(candidate.view(np.uint8), 1), connectivity=8)
     if count < 2:
         return np.zeros(candidate.shape, bool)
-    labels = _unside(labels, n, 1)
-    seeds = np.bincount(labels[seed & candidate], minlength=count)[1:]
-    window = stats[1:, cv2.CC_STAT_LEFT] // (size + 1)
-    order = np.lexsort((-seeds, window))
+    labels = _unside(labels, n, 1).reshape(n, -1)
+    seeded = np.flatnonzero(seed.reshape(n, -1) & candidate.reshape(n, -1))
+    label = labels.reshape(-1)[seeded]
+    seeds = np.bincount(label, minlength=count)
+    window = np.zeros(count, np.int64)
+    window[label] = seeded // (size * size)
+    present = np.flatnonzero(seeds[1:]) + 1
+    order = present[np.lexsort((-seeds[present], window[present]))]
     first = order[np.r_[True, window[order][1:] != window[order][:-1]]]
     best = np.zeros(n, np.int64)
-    best[window[first]] = np.where(seeds[first] > 0, first + 1, 0)
-    return ((labels.reshape(n, -1) == best[:, None]) & (best[:, None] > 0)).reshape(candidate.shape)
+    best[window[first]] = first
+    return ((labels == best[:, None]) & (best[:, None] > 0)).reshape(candidate.shape)
 
 
 def _side_by_side(windows: np.ndarray, gap: int) -> np.ndarray:
@@ -518,11 +532,73 @@ def detect_many(
     boxes = np.concatenate([found[k][0] for k in present])
     starts = np.concatenate([found[k][1] for k in present])
     job_of = np.concatenate([np.full(len(found[k][0]), k) for k in present])
-    # One window size for all blobs, so that all windows are measured in a
-    # handful of whole-array operations, not a Python loop. Windows start on
-    # the coarse grid, so that each window's coarse pixels are a plain block of
-    # the coarse image, repeated to full resolution.
-    cells = int(np.ceil((int(boxes[:, 2:].max()) * scale + 2 * window_pad_px) / scale))
+    cells = np.ceil((boxes[:, 2:].max(axis=1) * scale + 2 * window_pad_px) / scale).astype(int)
+    x, y = np.empty(len(boxes)), np.empty(len(boxes))
+    area, score, good = np.empty(len(boxes)), np.empty(len(boxes)), np.empty(len(boxes), bool)
+    for group, group_cells in _size_classes(cells):
+        (x[group], y[group], area[group], score[group], good[group]) = _measure(
+            jobs, binaries, boxes[group], starts[group], job_of[group], group_cells, scale, is_prob,
+            threshold=threshold, grow_threshold=grow_threshold, centre_ring_px=centre_ring_px,
+            min_area_px=min_area_px, block_detail_min_px=block_detail_min_px, coverage_floor=coverage_floor)
+    for k in present:
+        mine = good & (job_of == k)
+        results[k] = {"x": x[mine], "y": y[mine], "area": area[mine], "score": score[mine]}
+    return results
+
+
+def _size_classes(cells: np.ndarray) -> list[tuple[np.ndarray, int]]:
+    """The blobs' windows in at most two sizes: (blob indices, window cells) per size.
+
+    All windows of one size are measured in a handful of whole-array
+    operations (:func:`_measure`), not a Python loop; but one large blob (a
+    marker smeared by motion, two touching) would make all ~40 windows of a
+    frame pair its size. The split is where the pixels saved outweigh a second
+    pass's overhead, counted as ``_PASS_OVERHEAD_CELLS`` coarse cells.
+    """
+    order = np.argsort(cells, kind="stable")
+    ordered = cells[order]
+    largest = int(ordered[-1])
+    n = len(cells)
+    # Cost of the first k blobs at their own largest size and the rest at the largest.
+    k = np.arange(1, n)
+    split = k * ordered[k - 1] ** 2 + (n - k) * largest**2 + _PASS_OVERHEAD_CELLS
+    if n < 2 or split.min() >= n * largest**2:
+        return [(np.arange(n), largest)]
+    best = int(k[np.argmin(split)])
+    return [(np.sort(order[:best]), int(ordered[best - 1])), (np.sort(order[best:]), largest)]
+
+
+def _measure(
+    jobs: list[tuple[ColourModel, np.ndarray, np.ndarray | None]],
+    binaries: list[np.ndarray],
+    boxes: np.ndarray,
+    starts: np.ndarray,
+    job_of: np.ndarray,
+    cells: int,
+    scale: int,
+    is_prob: bool,
+    *,
+    threshold: float,
+    grow_threshold: float,
+    centre_ring_px: int,
+    min_area_px: float,
+    block_detail_min_px: float | None,
+    coverage_floor: float,
+) -> tuple[np.ndarray, ...]:
+    """Measure candidate blobs in (cells * scale)-pixel windows, as :func:`detect_many` describes.
+
+    ``boxes`` (m, 4) and ``starts`` (m, 2) are coarse, ``job_of`` (m,) the
+    job of each, sorted. Windows start on the coarse grid, so that each
+    window's coarse pixels are a plain block of the coarse image, repeated
+    to full resolution.
+
+    Returns
+    -------
+    x, y, area, score : (m,) float
+    good : (m,) bool
+        Within the colour model's area and shape limits.
+    """
+    present = np.unique(job_of)
     size = cells * scale
     span = np.arange(size)
     height, width = np.array([image.shape[:2] for _, image, _ in jobs])[job_of].T
@@ -542,7 +618,9 @@ def detect_many(
         probability = pixels.astype(np.float32)
         grow = probability
     else:
-        hsv = cv2.cvtColor(pixels.reshape(-1, size, 3), cv2.COLOR_BGR2HSV)
+        # As one row: cvtColor pays per row, and on a stack of narrow windows
+        # that was ten times the conversion itself.
+        hsv = cv2.cvtColor(pixels.reshape(1, -1, 3), cv2.COLOR_BGR2HSV)
         # Too dark to be a marker: lut_lookup's rule, for all jobs' windows at once.
         value = cv2.extractChannel(hsv, 2).reshape(len(pixels), -1)
         dark = (value < limits["value_min"][:, None]).reshape(pixels.shape[:3])
@@ -592,10 +670,7 @@ def detect_many(
         (area >= np.maximum(limits["area_min"], min_area_px)) & (area <= limits["area_max"])
         & (elongation <= limits["max_elongation"]) & (fill >= limits["min_fill"]) & (weight > 0)
     )
-    for k in present:
-        mine = good & (job_of == k)
-        results[k] = {"x": x[mine], "y": y[mine], "area": area[mine].astype(float), "score": score[mine].astype(float)}
-    return results
+    return x, y, area.astype(float), score.astype(float), good
 
 
 def _coarse_hsv(bgr: np.ndarray, downsample: int) -> np.ndarray:
