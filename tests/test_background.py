@@ -275,7 +275,7 @@ def test_locate_markers_writes_points3d(session, tmp_path: Path):
     true = ids >= 0
     error = np.linalg.norm(points["tool_xyz"][true] - tool_truth[points["tool_frame"][true], ids[true]], axis=1)
     assert np.median(error) <= 0.06
-    path = background.write_points3d(tmp_path / "points3d.h5", points, session="synthetic", params={"a": 1})
+    background.write_points3d(tmp_path / "points3d.h5", points, session="synthetic", params={"a": 1})
     data, attrs = io.read_h5(tmp_path / "points3d.h5")
     assert attrs["session"] == "synthetic" and data["background"].shape == (N_FRAMES, 15, 3)
     assert data["tool_xyz"].shape == (len(points["tool_frame"]), 3)

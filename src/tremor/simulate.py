@@ -766,15 +766,15 @@ def _instrument(scene: Scene, rng, *, tip, azimuth_deg, n_markers, radius, ampli
 def _instruments(scene: Scene) -> list[_Instrument]:
     rng = np.random.default_rng([scene.seed, 6])
     offset = _scene_offset(scene)
-    level = scene.working_distance_mm + scene.tissue_depth_mm - 1.5
-    tools = [_instrument(scene, rng, tip=np.array([-1.5, -0.5, level]) + offset + np.r_[rng.normal(0, 0.5, 2), 0],
+    working_area = np.array([-1.5, -0.5, scene.working_distance_mm + scene.tissue_depth_mm - 1.5])
+    tools = [_instrument(scene, rng, tip=working_area + offset + np.r_[rng.normal(0, 0.5, 2), 0],
                          azimuth_deg=-65 + rng.uniform(-5, 5), n_markers=scene.n_tool_markers,
                          radius=scene.shaft_diameter_mm / 2, amplitude=scene.intentional_amplitude_mm,
                          max_freq=scene.intentional_max_freq_hz, tremor_freq=scene.tremor_freq_hz,
                          tremor_amplitude=scene.tremor_amplitude_mm, tremor_noise=scene.tremor_noise_mm,
                          static=scene.static_tool, grey=0.62)]
     if scene.second_instrument:
-        tools.append(_instrument(scene, rng, tip=np.array([-1.5, -0.5, level]) + scene.second_tip_mm + offset,
+        tools.append(_instrument(scene, rng, tip=working_area + scene.second_tip_mm + offset,
                                  azimuth_deg=100,
                                  n_markers=3, radius=0.75, amplitude=3.0, max_freq=1.0,
                                  tremor_freq=rng.uniform(5, 12), tremor_amplitude=rng.uniform(0.04, 0.1),
