@@ -12,6 +12,9 @@ track), and prints one row per session against its truth:
 - ``bg_unseen``: background markers never placed (NaN in every frame);
 - ``T_mm``: median error of the motion compensation at the working area;
 - ``model``: instrument markers modelled / true;
+- ``model_mm``: the modelled markers' largest distance from the true ones
+  after one rigid alignment (each modelled marker taken as the true one
+  most of its matched points lie nearest; NaN for fewer than three);
 - ``tracked``: fraction of the frames with >= 2 instrument markers at least
   half visible in both cameras that are tracked (issue 6 asks >= 0.95);
 - ``rmse_mm``: trajectory against the true centroid after one rigid alignment;
@@ -46,6 +49,20 @@ def band_rms(xyz: np.ndarray, tracked: np.ndarray, fps: float, band_hz=(4.0, 12.
     return np.sqrt(np.mean(signal.sosfiltfilt(sos, filled, axis=0)[tracked] ** 2, axis=0))
 
 
+def model_error(model: np.ndarray, marker_index: np.ndarray, points: dict, truth: dict) -> float:
+    """Largest distance, mm, of the modelled markers from the true ones after one rigid alignment."""
+    # The points the track numbers: the finite ones.
+    xyz, frame = tool._check_points(points["tool_xyz"], points["tool_frame"], len(truth["tool_centroid"]))
+    nearest = np.linalg.norm(truth["tool_markers_camera"][frame] - xyz[:, None], axis=2).argmin(1)
+    rows = [m for m in range(len(model)) if (marker_index == m).any()]
+    if len(rows) < 3:
+        return float("nan")
+    true_rows = [np.bincount(nearest[marker_index == m]).argmax() for m in rows]
+    body = truth["tool_markers_body"][true_rows]
+    aligned = rigid.apply(rigid.fit_rigid(model[rows], body), model[rows])
+    return float(np.linalg.norm(aligned - body, axis=1).max())
+
+
 def run_session(job: tuple[int, str, str, int, str]) -> dict:
     """One rendered session through the chain, scored against its truth."""
     seed, condition, variant, n_frames, out = job
@@ -75,6 +92,7 @@ def run_session(job: tuple[int, str, str, int, str]) -> dict:
             track = tool.track_tool(model, points["tool_xyz"], points["tool_frame"], n_frames, T_to_first=T,
                                     **pixels)
             path = tool.trajectory(track, T, fps)
+            row["model_mm"] = model_error(model, track["marker_index"], points, truth)
     except Exception as error:  # a row per session, whatever stops it
         return {**row, "error": f"{type(error).__name__}: {str(error)[:160]}"}
     seen = ((truth["tool_visible_left"] >= 0.5) & (truth["tool_visible_right"] >= 0.5)).sum(1) >= 2
@@ -110,7 +128,8 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, help="keep the rendered sessions here (default: a temporary folder)")
     args = parser.parse_args()
-    columns = ["session", "bg_unseen", "T_mm", "model", "tracked", "rmse_mm", "band_x", "band_y", "band_z", "error"]
+    columns = ["session", "bg_unseen", "T_mm", "model", "model_mm", "tracked", "rmse_mm", "band_x", "band_y", "band_z",
+               "error"]
     with tempfile.TemporaryDirectory() as scratch:
         out = str(args.out or scratch)
         jobs = [(s, c, v, args.frames, out) for s in args.seeds for c in args.conditions for v in args.variants]
