@@ -454,9 +454,10 @@ def detect_many(
     """The blobs of several (model, image) pairs, measured together, as :func:`detect_blobs` finds them.
 
     The windows of all the images' blobs (a frame pair's, of both marker
-    kinds) are measured in one set of whole-array operations: on a frame
-    pair's ~40 small windows the cost is mostly the per-call overhead of
-    NumPy and OpenCV, so four calls' worth of windows cost little more than one.
+    kinds) are measured in one set of whole-array operations per window size
+    (one or two, :func:`_size_classes`): on a frame pair's ~40 small windows
+    the cost is mostly the per-call overhead of NumPy and OpenCV, so four
+    calls' worth of windows cost little more than one.
 
     Parameters
     ----------
@@ -551,8 +552,8 @@ def _size_classes(cells: np.ndarray) -> list[tuple[np.ndarray, int]]:
 
     All windows of one size are measured in a handful of whole-array
     operations (:func:`_measure`), not a Python loop; but one large blob (a
-    marker smeared by motion, two touching) would make all ~40 windows of a
-    frame pair its size. The split is where the pixels saved outweigh a second
+    marker run into the tinted shadow beside it, two markers touching) would
+    make all ~40 windows of a frame pair its size. The split is where the pixels saved outweigh a second
     pass's overhead, counted as ``_PASS_OVERHEAD_CELLS`` coarse cells.
     """
     order = np.argsort(cells, kind="stable")
