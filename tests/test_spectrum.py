@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from tremor import io
-from tremor.spectrum import load_covariance, load_trajectory, noise_floor, tremor_spectrum, write_spectrum
+from tremor.spectrum import (band_rms_above_floor, load_covariance, load_trajectory, noise_floor, tremor_spectrum,
+                             write_spectrum)
 
 KIEL = Path(__file__).resolve().parents[2] / "shared" / "data" / "tremor_kiel_omc_imu"
 
@@ -102,7 +103,18 @@ def test_noise_floor_is_what_noise_of_that_covariance_reads():
     true = tremor_spectrum(tremor, fps).band_rms_mm
     assert np.sqrt(np.mean(with_tremor ** 2) - floor ** 2) == pytest.approx(true, rel=0.1)
     assert np.sqrt(np.mean(with_tremor ** 2)) > 1.5 * true
+    # And per reading: a tremor half the floor is read within 0.0016 mm (median) instead of 0.0094.
+    above = np.array([band_rms_above_floor(reading, floor) for reading in with_tremor])
+    assert np.mean(above) == pytest.approx(true, rel=0.1)
+    assert np.median(np.abs(above - true)) < np.median(np.abs(with_tremor - true)) / 3
     assert math.isnan(noise_floor(covariance[:15], fps))  # shorter than three periods of 4 Hz
+
+
+def test_band_rms_above_floor_subtracts_in_power():
+    assert band_rms_above_floor(0.05, 0.03) == pytest.approx(0.04)
+    assert band_rms_above_floor(0.02, 0.03) == 0.0  # the floor above the reading: nothing resolved
+    assert band_rms_above_floor(0.05, 0.0) == 0.05
+    assert math.isnan(band_rms_above_floor(0.05, math.nan)) and math.isnan(band_rms_above_floor(math.nan, 0.01))
 
 
 def test_band_limits_the_peak_search():

@@ -448,12 +448,23 @@ def test_demo_noise_floor_is_what_the_measurement_error_reads(demo_run):
 
 
 @pytest.mark.slow
+def test_demo_band_rms_above_the_floor_is_nearer_the_truth(demo_run):
+    """The band RMS less the session's own noise floor, in power, against the raw band RMS: nearer the truth."""
+    for row in _demo_table(demo_run):
+        raw, above, true = (float(row[k]) for k in ("band_rms_mm", "band_rms_above_floor_mm", "true_band_rms_mm"))
+        print(f"\n{row['session']}: band RMS {raw:.4f} mm ({raw / true - 1:+.1%}), above the floor {above:.4f} "
+              f"({above / true - 1:+.1%}), true {true:.4f}")
+        assert abs(above - true) < abs(raw - true), row["session"]
+
+
+@pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
     "the tool markers' depth noise: measured +71 % and +166 % on this 90-frame demo (+90 % and +153 % on the "
     "300-frame one: 0.0187 against 0.0099 mm, 0.0199 against 0.0079 mm), the error being 0.013-0.018 mm in z "
     "and 0.0015-0.0022 mm across, against a robot's true band RMS of ~0.01 mm; the sessions' own noise floors say "
     "so (0.016 and 0.020 mm here, 0.0145 and 0.019 mm at 300 frames; test_motion_e2e: a motionless instrument "
-    "reads 0.016 mm z)"))
+    "reads 0.016 mm z); the band RMS less the floor, in power, reads -36 % and -44 % here, +20 % and -36 % at "
+    "300 frames"))
 def test_demo_robot_band_rms_within_20_percent_of_the_truth(demo_run):
     errors = _band_rms_errors(demo_run, "robot")
     print(f"\nrobot band RMS, measured against true: {errors}")

@@ -100,6 +100,7 @@ def colour_model_figure(
 AXES = ("x", "y", "z")
 MEASURE_LABELS = {
     "band_rms_mm": "tremor band RMS displacement (mm)",
+    "band_rms_above_floor_mm": "band RMS less the noise floor (mm)",
     "peak_amplitude_mm": "peak amplitude, x + y + z (mm)",
     "peak_freq_hz": "peak frequency (Hz)",
 }

@@ -8,11 +8,13 @@ from typing import Any, Iterable, Mapping
 
 TABLE_FIELDS = (
     "session", "condition", "subject", "n_frames", "fps", "tracked_fraction", "calibration_rms_px",
-    "stabilisation_residual_mm", "peak_freq_hz", "peak_amplitude_mm", "band_rms_mm", "noise_floor_mm", "insufficient",
+    "stabilisation_residual_mm", "peak_freq_hz", "peak_amplitude_mm", "band_rms_mm", "noise_floor_mm",
+    "band_rms_above_floor_mm", "insufficient",
 )
 # (measured field, true field, unit) for simulated sessions.
 TRUTH_PAIRS = (
     ("band_rms_mm", "true_band_rms_mm", "mm"),
+    ("band_rms_above_floor_mm", "true_band_rms_mm", "mm"),
     ("peak_amplitude_mm", "true_peak_amplitude_mm", "mm"),
     ("peak_freq_hz", "true_peak_freq_hz", "Hz"),
     ("peak_freq_hz", "true_tremor_freq_hz", "Hz"),
@@ -82,7 +84,9 @@ def summary_page(rows: list[Mapping[str, Any]], comparisons: Mapping[str, Mappin
         "Tremor study",
         html_table(rows, TABLE_FIELDS, caption="Sessions (tremor_summary.tsv)")
         + "<p>noise_floor_mm: the band RMS that the measurement's own noise gives (from the instrument fit's "
-          "per-frame uncertainty). A band RMS not well above it is noise, not tremor the video resolves.</p>"
+          "per-frame uncertainty). A band RMS not well above it is noise, not tremor the video resolves. "
+          "band_rms_above_floor_mm: the band RMS less the floor, in power, an estimate of the tremor's own "
+          "(rough where the two are close).</p>"
         + html_table(comparison_rows(comparisons),
                      ("measure", "test", "n", "medians", "p", "smallest possible p", "effect size", "conclusion"),
                      caption="Comparison of conditions (comparison.json)"),

@@ -565,6 +565,32 @@ def noise_floor(
     return float(np.sqrt(np.mean(power)))
 
 
+def band_rms_above_floor(band_rms_mm: float, noise_floor_mm: float) -> float:
+    """The tremor's own band RMS: the measured one less the noise floor, in power, mm.
+
+    Measurement noise independent of the motion adds to the band's power, so
+    ``sqrt(band_rms_mm**2 - noise_floor_mm**2)`` estimates what the motion
+    alone gives (0 where the floor is the larger: nothing resolved). Where
+    the floor nears the measured value the estimate rests on their difference
+    and is rough; the raw band RMS and the floor stay beside it.
+
+    Parameters
+    ----------
+    band_rms_mm : float
+        Measured band RMS (:func:`tremor_spectrum`), mm.
+    noise_floor_mm : float
+        The band RMS that the measurement's noise alone gives (:func:`noise_floor`), mm.
+
+    Returns
+    -------
+    float
+        mm; NaN when either is NaN.
+    """
+    if not (math.isfinite(band_rms_mm) and math.isfinite(noise_floor_mm)):
+        return math.nan
+    return math.sqrt(max(band_rms_mm**2 - noise_floor_mm**2, 0.0))
+
+
 def write_spectrum(
     path: str | os.PathLike, result: SpectrumResult, *, session: str, params: Mapping[str, Any],
     noise_floor_mm: float = math.nan,

@@ -11,11 +11,13 @@ from typing import Any, Iterable
 import numpy as np
 from scipy import stats
 
+from tremor import spectrum
+
 SUMMARY_FIELDS = (
     "session", "condition", "subject", "n_frames", "fps", "tracked_fraction", "calibration_rms_px",
     "stabilisation_residual_mm", "peak_freq_hz", "peak_amplitude_mm", "band_rms_mm",
 )
-MEASURES = ("band_rms_mm", "peak_amplitude_mm", "peak_freq_hz")
+MEASURES = ("band_rms_mm", "band_rms_above_floor_mm", "peak_amplitude_mm", "peak_freq_hz")
 
 
 def _number(value: Any) -> float | None:
@@ -155,7 +157,7 @@ def session_summary(
     spectrum_attrs : dict
         Attributes of spectrum.h5 (peak, band RMS, ``insufficient``,
         ``reason``, ``noise_floor_mm``: the band RMS measurement noise alone
-        gives).
+        gives; ``band_rms_above_floor_mm`` is the band RMS less it, in power).
     truth_spectrum : SpectrumResult, optional
         The same analysis of the simulator's true instrument centroid
         (simulated sessions only).
@@ -180,6 +182,7 @@ def session_summary(
         "insufficient_reason": str(spectrum_attrs.get("reason") or ""),
         "noise_floor_mm": float(spectrum_attrs.get("noise_floor_mm", float("nan"))),
     }
+    summary["band_rms_above_floor_mm"] = spectrum.band_rms_above_floor(summary["band_rms_mm"], summary["noise_floor_mm"])
     if truth_spectrum is not None:
         summary.update(
             true_peak_freq_hz=float(truth_spectrum.peak_freq_hz),
