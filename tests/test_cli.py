@@ -102,3 +102,22 @@ def test_spectrum_of_a_csv_and_what_it_needs(capsys, tmp_path):
     assert code == 1 and "--fps" in err and str(trajectory) in err
     code, _, err = run(capsys, "spectrum", tmp_path / "missing.csv", "--fps", 30)
     assert code == 1 and "missing.csv" in err
+
+
+def test_spectrum_of_a_trajectory_with_its_covariance_gives_the_noise_floor(capsys, tmp_path):
+    rng = np.random.default_rng(0)
+    t = np.arange(300) / 30.0
+    xyz = np.column_stack([0.02 * np.sin(2 * np.pi * 7 * t), np.zeros(300), 0.01 * rng.standard_normal(300)])
+    covariance = np.tile(np.diag([1e-8, 1e-8, 1e-4]), (300, 1, 1))
+    path = io.write_h5(tmp_path / "trajectory.h5", {"xyz": xyz, "xyz_covariance": covariance}, session="s", params={},
+                       attrs={"fps": 30.0})
+    code, out, _ = run(capsys, "spectrum", path, "--json")
+    result = json.loads(out)
+    floor, band = result["noise_floor_mm"], result["band_rms_mm"]
+    assert code == 0 and 0 < floor < band
+    assert result["band_rms_above_floor_mm"] == pytest.approx(np.sqrt(band**2 - floor**2))
+    # The sinusoid's own band RMS, 0.02 / sqrt(2), is what is left once the noise's power is taken out,
+    assert result["band_rms_above_floor_mm"] == pytest.approx(0.02 / np.sqrt(2), rel=0.05)
+    assert band > 1.1 * 0.02 / np.sqrt(2)  # which the raw band RMS is not
+    code, out, _ = run(capsys, "spectrum", path)
+    assert "noise floor" in out and "less the floor" in out

@@ -123,6 +123,8 @@ def cmd_spectrum(args: argparse.Namespace) -> int:
     if covariance is not None and not result.insufficient:
         payload["noise_floor_mm"] = spectrum.noise_floor(covariance, fps, band_hz=band_hz)
         lines.append(f"noise floor {payload['noise_floor_mm']:.4f} mm (the band RMS of the measurement's own noise)")
+        payload["band_rms_above_floor_mm"] = spectrum.band_rms_above_floor(result.band_rms_mm, payload["noise_floor_mm"])
+        lines.append(f"band RMS less the floor {payload['band_rms_above_floor_mm']:.4f} mm (in power: the tremor's own)")
     if result.insufficient:
         lines.append(f"insufficient: {result.reason}")
     _print(args, payload, lines)
