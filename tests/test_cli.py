@@ -116,8 +116,8 @@ def test_spectrum_of_a_trajectory_with_its_covariance_gives_the_noise_floor(caps
     floor, band = result["noise_floor_mm"], result["band_rms_mm"]
     assert code == 0 and 0 < floor < band
     assert result["band_rms_above_floor_mm"] == pytest.approx(np.sqrt(band**2 - floor**2))
-    # The sinusoid's own band RMS, 0.02 / sqrt(2), is what is left once the noise's power is taken out,
+    # Once the noise's power is taken out, what is left is the sinusoid's own band RMS; the raw one is well above.
     assert result["band_rms_above_floor_mm"] == pytest.approx(0.02 / np.sqrt(2), rel=0.05)
-    assert band > 1.1 * 0.02 / np.sqrt(2)  # which the raw band RMS is not
+    assert band > 1.1 * 0.02 / np.sqrt(2)
     code, out, _ = run(capsys, "spectrum", path)
     assert "noise floor" in out and "less the floor" in out
