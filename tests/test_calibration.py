@@ -106,8 +106,7 @@ def test_lab_board_shape_predicts_held_out_views(lab_detections, lab_calibration
             candidates = []
             for M, t in shape._candidates(objects[:, :2]):
                 board = objects.copy()
-                board[:, 2] = np.linalg.det(M) * calibration._height_terms(
-                    objects[:, :2] @ M.T + t, shape.centre, shape.half) @ shape.coefficients
+                board[:, 2] = shape.placed_terms(objects[:, :2], M, t) @ shape.coefficients
                 candidates.append(_stereo_pose_rms(shaped_rig, board, left_px, right_px))
             shaped.append(min(candidates))
     flat, shaped = np.array(flat), np.array(shaped)

@@ -627,10 +627,7 @@ def _stereo_calibrate(sets, image_size, flags, guess, heights=None, mono=True):
     calibration starts from the intrinsics of ``guess``.
     """
     def board(k, points):
-        points = np.array(points, dtype=np.float64)
-        if heights is not None:
-            points[:, 2] = heights(k, points[:, :2])
-        return points.astype(np.float32)
+        return _lifted(points, k, heights).astype(np.float32)
 
     if mono:
         views = [{side: (board(k, s[side][0]), s[side][1]) for side in ("left", "right")} for k, s in enumerate(sets)]
@@ -682,13 +679,16 @@ def _calibrate(sets, image_size, flags, poses=False, guess: StereoRig | None = N
             break
     if not poses:
         return rig, rms, per_view
-    boards = []
-    for k, s in enumerate(sets):
-        points = np.array(s["common"][0], dtype=np.float64)
-        if shape is not None:
-            points[:, 2] = shape.heights(k, points[:, :2])
-        boards.append(points)
+    boards = [_lifted(s["common"][0], k, None if shape is None else shape.heights) for k, s in enumerate(sets)]
     return rig, rms, per_view, board_poses, boards
+
+
+def _lifted(points, k: int, heights) -> np.ndarray:
+    """(n, 3) float64 board points of view ``k`` with their heights (``heights(k, xy)``, mm; None: flat)."""
+    points = np.array(points, dtype=np.float64)
+    if heights is not None:
+        points[:, 2] = heights(k, points[:, :2])
+    return points
 
 
 def _height_terms(xy: np.ndarray, centre: np.ndarray, half: float) -> np.ndarray:
@@ -752,7 +752,10 @@ class _BoardShape:
         return self._terms(k, xy) @ self.coefficients
 
     def _terms(self, k, xy):
-        M, t = self.placements[k]
+        return self.placed_terms(xy, *self.placements[k])
+
+    def placed_terms(self, xy: np.ndarray, M: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(n, 7) :func:`_height_terms` of (n, 2) board points (mm) placed on the reference by ``M @ p + t``."""
         # A mirrored numbering turns the board over, so its heights change sign.
         return np.linalg.det(M) * _height_terms(np.asarray(xy, float) @ M.T + t, self.centre, self.half)
 
@@ -809,19 +812,15 @@ class _BoardShape:
 
     def _place(self, rig, sets, board_poses):
         """Place each view by the symmetry and offset that best match its own fitted height to the reference's."""
-        own = []
-        for s, (rvec, tvec) in zip(sets, board_poses):
-            xy = np.asarray(s["common"][0], float)[:, :2]
-            terms = _height_terms(xy, self.centre, self.half)
-            own.append(np.linalg.lstsq(*self._normal_equations(rig, s, rvec, tvec, terms, np.zeros(len(xy))),
-                                       rcond=None)[0])
+        terms = [_height_terms(np.asarray(s["common"][0], float)[:, :2], self.centre, self.half) for s in sets]
+        own = [np.linalg.lstsq(*self._normal_equations(rig, s, rvec, tvec, view_terms, np.zeros(len(view_terms))),
+                               rcond=None)[0] for s, (rvec, tvec), view_terms in zip(sets, board_poses, terms)]
         for k, s in enumerate(sets):
             if self.placements[k] is not None:
                 continue
             xy = np.asarray(s["common"][0], float)[:, :2]
-            mine = _height_terms(xy, self.centre, self.half) @ own[k]
-            misfits = [(np.sum((mine - np.linalg.det(M) * _height_terms(xy @ M.T + t, self.centre, self.half)
-                                @ own[self.reference]) ** 2), i, (M, t))
+            mine = terms[k] @ own[k]
+            misfits = [(np.sum((mine - self.placed_terms(xy, M, t) @ own[self.reference]) ** 2), i, (M, t))
                        for i, (M, t) in enumerate(self._candidates(xy))]
             self.placements[k] = min(misfits)[2] if misfits else None
 
