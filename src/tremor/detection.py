@@ -553,8 +553,9 @@ def _size_classes(cells: np.ndarray) -> list[tuple[np.ndarray, int]]:
     All windows of one size are measured in a handful of whole-array
     operations (:func:`_measure`), not a Python loop; but one large blob (a
     marker run into the tinted shadow beside it, two markers touching) would
-    make all ~40 windows of a frame pair its size. The split is where the pixels saved outweigh a second
-    pass's overhead, counted as ``_PASS_OVERHEAD_CELLS`` coarse cells.
+    make all ~40 windows of a frame pair its size. The split is where the
+    pixels saved outweigh a second pass's overhead, counted as
+    ``_PASS_OVERHEAD_CELLS`` coarse cells.
     """
     order = np.argsort(cells, kind="stable")
     ordered = cells[order]
