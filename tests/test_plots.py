@@ -98,7 +98,7 @@ def _rows():
     rows = []
     for (subject, condition), value in values.items():
         rows.append({"session": f"{subject}_{condition}", "condition": condition, "subject": subject,
-                     "band_rms_mm": value, "peak_amplitude_mm": 2 * value, "peak_freq_hz": 8.0 if condition == "manual" else 6.0,
+                     "band_rms_mm": value, "band_rms_above_floor_mm": 0.9 * value, "peak_amplitude_mm": 2 * value, "peak_freq_hz": 8.0 if condition == "manual" else 6.0,
                      "insufficient": False, "true_band_rms_mm": value * 1.1, "true_tremor_freq_hz": 8.0})
     return rows
 

@@ -15,7 +15,7 @@ import numpy as np  # noqa: E402
 from scipy.sparse.csgraph import minimum_spanning_tree  # noqa: E402
 from scipy.spatial import distance_matrix  # noqa: E402
 
-from tremor import io  # noqa: E402
+from tremor import io, study  # noqa: E402
 from tremor.bundle import apply_per_frame  # noqa: E402
 from tremor.colour import ColourModel, probability_image  # noqa: E402
 from tremor.detection import detect_blobs  # noqa: E402
@@ -543,7 +543,7 @@ def study_measures_figure(
     rows: list[Mapping],
     comparisons: Mapping[str, Mapping],
     *,
-    measures: tuple[str, ...] = ("band_rms_mm", "peak_amplitude_mm", "peak_freq_hz"),
+    measures: tuple[str, ...] = study.MEASURES,
     title: str = "",
 ) -> Path:
     """Each tremor measure per condition, one point per session, subjects who did both joined.
