@@ -1010,7 +1010,10 @@ def _refine_model(model, rig, tool_px_left, tool_px_right, tool_frame, fitted, *
         robust = np.where(norm <= huber_px, norm ** 2, 2 * huber_px * norm - huber_px ** 2).sum()
         return robust + strength * np.sum((model - start) ** 2)
 
-    # Levenberg-Marquardt: a frame's roll is weakly given, and plain Gauss-Newton steps overshoot it.
+    # Levenberg-Marquardt: a frame's roll is weakly given, and plain Gauss-Newton steps overshoot it. By hand rather
+    # than least_squares: on test_model_and_poses_fitted_together's shaft its "trf" with the sparse Jacobian (lsmr)
+    # took 110-130 iterations with tight lsmr tolerances and did not converge in 200 with the defaults, where these
+    # Schur-complement steps take 8; its exact solvers need the dense Jacobian (six columns a frame).
     damping, current = 1e-3, cost(state, model)
     for _ in range(iterations):
         residual, jf, weight = _linearise(lambda x: project(x, model), state, observed, huber_px)
