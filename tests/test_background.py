@@ -303,8 +303,10 @@ def test_template_from_frames_that_each_miss_markers():
     fitted = np.linalg.norm(result["background_fitted"][ok] - occluded["truth"][ok][:, order], axis=2)
     assert np.max(fitted) < 0.15 and np.median(fitted) < 0.05
     # The markers' count is still checked against what the frames agree on, both ways.
-    with pytest.raises(io.InputError, match=r"18 background markers expected.* only 15 rigidly consistent"):
+    with pytest.raises(io.InputError, match=r"18 background markers expected.* only 15 rigidly consistent") as raised:
         background.build_template(occluded["rig"], occluded["detections"], 18)
+    # Template images are optional and the workflow never reads them: no advice to provide them.
+    assert "template_left.png" not in str(raised.value)
     with pytest.raises(io.InputError, match=r"14 background markers expected.* 15 rigidly consistent"):
         background.build_template(occluded["rig"], occluded["detections"], 14)
 

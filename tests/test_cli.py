@@ -121,3 +121,44 @@ def test_spectrum_of_a_trajectory_with_its_covariance_gives_the_noise_floor(caps
     assert band > 1.1 * 0.02 / np.sqrt(2)
     code, out, _ = run(capsys, "spectrum", path)
     assert "noise floor" in out and "less the floor" in out
+
+
+def test_json_output_is_json_where_a_value_is_missing(capsys, tmp_path):
+    trajectory = tmp_path / "short.csv"
+    trajectory.write_text("x,y,z\n1,2,3\n1,2,4\n")
+    code, out, _ = run(capsys, "spectrum", trajectory, "--fps", 30, "--json")
+
+    def no_nan(token):
+        raise AssertionError(f"{token} is not JSON")
+
+    result = json.loads(out, parse_constant=no_nan)
+    assert code == 0 and "insufficient" in result
+    assert result["peak_freq_hz"] is None and result["band_rms_mm"] is None and result["band_hz"] == [4.0, 12.0]
+
+
+@pytest.mark.parametrize("bad", [["--board", "nine-by-six"], ["--board", "2x6"], ["--square-mm", "-1.5"],
+                                 ["--square-mm", "0"], ["--square-mm", "nan"], []])
+def test_a_bad_argument_exits_1_before_any_work(session, capsys, tmp_path, bad):
+    folder, _ = session
+    argv = {"--board": "9x6", "--square-mm": "1.5"}
+    argv.update(zip(bad[::2], bad[1::2]))
+    if not bad:
+        argv.pop("--board")
+    flat = [item for pair in argv.items() for item in pair]
+    with pytest.raises(SystemExit) as raised:
+        cli.main(["calibrate", str(folder / "Calibration"), *flat, "-o", str(tmp_path / "calibration.h5")])
+    err = capsys.readouterr().err
+    assert raised.value.code == 1 and "tremor calibrate: error: " in err and "Traceback" not in err
+    assert not (tmp_path / "calibration.h5").exists()
+
+
+def test_an_output_that_cannot_be_written_is_a_message_not_a_traceback(capsys, tmp_path):
+    (tmp_path / "a_file").write_text("")
+    code, out, err = run(capsys, "simulate", tmp_path / "a_file", "--session", "S01", "--frames", 2)
+    assert code == 1 and out == "" and err.startswith("tremor simulate: ") and "a_file" in err
+
+
+def test_detect_names_a_missing_image(session, capsys, tmp_path):
+    folder, _ = session
+    code, out, err = run(capsys, "detect", folder / "Color_Markers", "--kind", "tool", tmp_path / "missing.png")
+    assert code == 1 and out == "" and err == f"tremor detect: {tmp_path / 'missing.png'}: file not found\n"

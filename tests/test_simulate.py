@@ -328,6 +328,10 @@ def test_bad_settings_raise_input_error(tmp_path):
     with pytest.raises(io.InputError, match="n_frames"):
         simulate.simulate_session(tmp_path, "s", n_frames=0)
     assert not (tmp_path / "s").exists()
+    for name in ("../outside", "a/b", "..", ""):
+        with pytest.raises(io.InputError, match="expected a folder name"):
+            simulate.simulate_session(tmp_path / "out", name, n_frames=2)
+    assert not any(tmp_path.iterdir())
 
 
 def test_second_instrument_and_lossless_codec(tmp_path):

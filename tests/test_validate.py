@@ -69,10 +69,11 @@ def test_missing_required_key(tmp_path, make_session):
 @pytest.mark.parametrize(
     ("changes", "key", "expected"),
     [
-        ({"checkerboard": {"inner_corners": [9]}}, "checkerboard.inner_corners", "two integers >= 2"),
-        ({"checkerboard": {"inner_corners": [9, 1]}}, "checkerboard.inner_corners", "two integers >= 2"),
-        ({"checkerboard": {"inner_corners": [9.0, 6]}}, "checkerboard.inner_corners", "two integers >= 2"),
-        ({"checkerboard": {"inner_corners": [9, 6, 4]}}, "checkerboard.inner_corners", "two integers >= 2"),
+        ({"checkerboard": {"inner_corners": [9]}}, "checkerboard.inner_corners", "two integers >= 3"),
+        ({"checkerboard": {"inner_corners": [9, 1]}}, "checkerboard.inner_corners", "two integers >= 3"),
+        ({"checkerboard": {"inner_corners": [2, 6]}}, "checkerboard.inner_corners", "two integers >= 3"),
+        ({"checkerboard": {"inner_corners": [9.0, 6]}}, "checkerboard.inner_corners", "two integers >= 3"),
+        ({"checkerboard": {"inner_corners": [9, 6, 4]}}, "checkerboard.inner_corners", "two integers >= 3"),
         ({"checkerboard": {"square_mm": 0}}, "checkerboard.square_mm", "a number > 0"),
         ({"checkerboard": {"square_mm": "2 mm"}}, "checkerboard.square_mm", "a number > 0"),
         ({"background": {"marker_count": 2}}, "background.marker_count", "an integer >= 3"),
@@ -87,6 +88,13 @@ def test_missing_required_key(tmp_path, make_session):
 def test_wrong_type(tmp_path, make_session, changes, key, expected):
     problem = only_problem(make_session(tmp_path, metadata=changes))
     assert problem.startswith("session.yaml") and f"'{key}'" in problem and expected in problem
+
+
+def test_session_yaml_not_text(tmp_path, make_session):
+    session_dir = make_session(tmp_path)
+    (session_dir / "session.yaml").write_bytes(b"condition: manual\nsubject: M\xfcller\n")
+    problem = only_problem(session_dir)
+    assert problem == "session.yaml: not UTF-8 text (byte 28 is not a character; expected a YAML file saved as UTF-8)"
 
 
 def test_session_yaml_not_a_mapping(tmp_path, make_session):

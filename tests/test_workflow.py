@@ -91,6 +91,14 @@ def test_bad_session_yaml_stops_before_any_job(tmp_path):
     assert "session.yaml" in output and "bogus" in output and "square_mm" in output
 
 
+def test_a_session_named_like_the_study_outputs_is_refused(tmp_path, make_session):
+    work = _workflow_copy(tmp_path)
+    make_session(work / "experiments", name="study")
+    dry = _run(work, "-n", "--config", "demo=false")
+    output = dry.stderr + dry.stdout
+    assert dry.returncode != 0 and "'study' is where the workflow writes the study's own outputs" in output
+
+
 # What each kind of change may rerun, in the rules' own names.
 STUDY_RULES = {"study_table", "report_tables", "study_figures", "study_report", "all"}
 SPECTRUM_AND_AFTER = {"spectrum", "session_figures", "summary"} | STUDY_RULES
@@ -469,3 +477,15 @@ def test_demo_robot_band_rms_within_20_percent_of_the_truth(demo_run):
     errors = _band_rms_errors(demo_run, "robot")
     print(f"\nrobot band RMS, measured against true: {errors}")
     assert errors and all(abs(error) <= 0.20 for error in errors.values()), errors
+
+
+def test_a_linked_session_folder_is_processed(tmp_path, make_session):
+    work = _workflow_copy(tmp_path)
+    make_session(work / "experiments", name="S01_manual")
+    elsewhere = make_session(tmp_path / "elsewhere", name="S02_robot")
+    (work / "experiments" / "S02_robot").symlink_to(elsewhere, target_is_directory=True)
+    (elsewhere.parent / "loop").symlink_to(work / "experiments", target_is_directory=True)
+    (work / "experiments" / "elsewhere").symlink_to(elsewhere.parent, target_is_directory=True)
+    dry, output, _ = _dry(work, "--config", "demo=false")
+    assert dry.returncode == 0, _tail(output)
+    assert {job.session for job in _planned(output) if job.rule == "summary"} == {"S01_manual", "S02_robot"}

@@ -479,7 +479,7 @@ def build_template(
             f"{min_seen_fraction:.0%} of them or more ({marker_count - max_unseen} needed, background.max_unseen in "
             f"the config; most seen: "
             f"{', '.join(f'{v:.0%}' for v in fraction[:marker_count + 1])}){none_whole}; check "
-            "background.marker_count or provide Color_Markers/Background/template_left.png and template_right.png")
+            "background.marker_count")
     stray = len(ranked) > marker_count and fraction[marker_count] >= min_seen_fraction
     if stray and fraction[marker_count] < stray_ratio * fraction[marker_count - 1]:
         # Seen far less often than every marker kept: a blob displaced while something half hid a marker, or

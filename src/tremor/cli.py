@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from pathlib import Path
 
@@ -15,11 +16,40 @@ def _board(text: str) -> tuple[int, int]:
         cols, rows = (int(part) for part in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"--board takes COLSxROWS inner corners, e.g. 9x6, not {text!r}") from None
+    # OpenCV's board detectors need more than two inner corners each way.
+    if min(cols, rows) < 3:
+        raise argparse.ArgumentTypeError(f"--board takes at least 3 inner corners each way (COLSxROWS, e.g. 9x6), "
+                                         f"not {text!r}")
     return cols, rows
 
 
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, not {text!r}")
+    return value
+
+
+def _null_nan(value):
+    # JSON has no NaN: a value the analysis could not give is null, as in summary.json.
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {key: _null_nan(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_null_nan(item) for item in value]
+    return value
+
+
 def _print(args: argparse.Namespace, payload: dict, lines: list[str]) -> None:
-    print(json.dumps(payload, indent=2, default=io._json_default) if args.json else "\n".join(lines))
+    if args.json:
+        payload = json.loads(json.dumps(payload, default=io._json_default))
+        print(json.dumps(_null_nan(payload), indent=2, allow_nan=False))
+    else:
+        print("\n".join(lines))
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -131,10 +161,18 @@ def cmd_spectrum(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """Exits 1 on a bad argument, as on bad data (CONTRACT section 4), not argparse's 2."""
+
+    def error(self, message: str):
+        self.print_usage(sys.stderr)
+        self.exit(1, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tremor", description=__doc__)
+    parser = _Parser(prog="tremor", description=__doc__)
     parser.add_argument("--version", action="version", version=f"tremor {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("validate", help="check a session folder against the data contract")
     p.add_argument("session_dir", type=Path)
@@ -160,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", help="stereo calibration from checkerboard pairs")
     p.add_argument("calibration_dir", type=Path, help="folder with Left_Imgs/ and Right_Imgs/ (or Left_Ims/, Right_Ims/)")
     p.add_argument("--board", type=_board, required=True, help="inner corners COLSxROWS, e.g. 9x6")
-    p.add_argument("--square-mm", dest="square_mm", type=float, required=True)
+    p.add_argument("--square-mm", dest="square_mm", type=_positive, required=True)
     p.add_argument("-o", "--output", type=Path, default=Path("calibration.h5"))
     p.add_argument("--subpix", action="store_true",
                    help="refine corners with cornerSubPix instead of a saddle-point fit to the detector's corners "
@@ -192,6 +230,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.run(args)
     except io.InputError as error:
+        print(f"tremor {args.command}: {error}", file=sys.stderr)
+        return 1
+    except OSError as error:  # a file the command cannot write or read: the user's, not a bug
         print(f"tremor {args.command}: {error}", file=sys.stderr)
         return 1
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
+import uuid
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
@@ -95,11 +95,11 @@ def write_h5(
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(handle)
+    # Not mkstemp: its file is private (0600), and a result should be as readable as any file the user writes.
+    tmp_name = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
     try:
         # track_order keeps the file's bytes independent of dict hashing.
-        with h5py.File(tmp_name, "w", track_order=True) as h5:
+        with h5py.File(tmp_name, "w-", track_order=True) as h5:
             _write_group(h5, datasets)
             h5.attrs["session"] = session
             h5.attrs["tremor_version"] = __version__
@@ -200,9 +200,11 @@ def read_image(path: str | os.PathLike, *, grey: bool = False) -> np.ndarray:
     Raises
     ------
     InputError
-        When the file is missing or OpenCV cannot decode it.
+        When the file is missing or OpenCV cannot decode it (saying which).
     """
     path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR)
     if image is None:
         raise InputError(f"{path}: cannot read this file as an image")
@@ -212,6 +214,8 @@ def read_image(path: str | os.PathLike, *, grey: bool = False) -> np.ndarray:
 def read_mask(path: str | os.PathLike) -> np.ndarray:
     """Read an annotation mask: True where a pixel is a marker (value > 127)."""
     path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
     mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if mask is None:
         raise InputError(f"{path}: cannot read this file as a mask image")
@@ -292,10 +296,14 @@ def load_yaml(path: str | os.PathLike) -> Any:
     """Parse a YAML file; a syntax error names the file and line."""
     path = Path(path)
     try:
-        with open(path) as handle:
+        # Bytes: YAML's own reader picks the encoding (UTF-8/16) whatever the locale, and names bad bytes.
+        with open(path, "rb") as handle:
             return yaml.safe_load(handle)
     except FileNotFoundError:
         raise InputError(f"{path}: file not found") from None
+    except yaml.reader.ReaderError as error:
+        raise InputError(f"{path}: not UTF-8 text (byte {error.position} is not a character; expected a YAML "
+                         "file saved as UTF-8)") from None
     except yaml.YAMLError as error:
         mark = getattr(error, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""

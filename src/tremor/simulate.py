@@ -1299,6 +1299,8 @@ def simulate_session(out_dir, session: str, *, condition: str = "manual", subjec
             f"session {session!r}: needs n_frames >= 1, fps > 0, image_size >= 64 px, n_background_markers >= 3, "
             f"n_tool_markers >= 1 and n_calibration_views >= 1 (got {scene.n_frames}, {scene.fps}, "
             f"{scene.image_size}, {scene.n_background_markers}, {scene.n_tool_markers}, {scene.n_calibration_views})")
+    if session in ("", ".", "..") or Path(session).name != session or "\\" in session:
+        raise io.InputError(f"session {session!r}: expected a folder name (no path separators), the session's id")
     out_dir = Path(out_dir)
     session_dir = out_dir / session
     if session_dir.is_dir() and any(session_dir.iterdir()):

@@ -37,13 +37,31 @@ DEMO_DIR = EXPERIMENTS / "demo"
 DEMO_SESSIONS = {entry["session"]: entry for entry in config["demo_sessions"]} if demo_enabled() else {}
 
 
+# Result folders beside the sessions' own: a session may not take their names.
+RESERVED_NAMES = {"study": "outputs", "logs": "logs"}
+
+
 def discover_sessions(root):
-    """Every folder below root with a session.yaml, keyed by folder name."""
-    found = {}
-    for folder, subfolders, files in os.walk(root):
+    """Every folder below root with a session.yaml, keyed by folder name.
+
+    Linked folders count (a study often links sessions kept elsewhere); a
+    folder reached twice is taken once, so that a link back up the tree
+    does not loop."""
+    found, seen = {}, set()
+    for folder, subfolders, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(folder)
+        if real in seen:
+            subfolders.clear()
+            continue
+        seen.add(real)
         if "session.yaml" in files:
             subfolders.clear()
             name = Path(folder).name
+            if name in RESERVED_NAMES:
+                raise WorkflowError(
+                    f"session folder {folder}: {name!r} is where the workflow writes the study's own "
+                    f"{RESERVED_NAMES[name]} ({RESULTS / name}); rename the folder"
+                )
             if name in found:
                 raise WorkflowError(
                     f"two session folders are both named {name!r}: {found[name]} and {folder}; "

@@ -30,8 +30,9 @@ properties:
         type: array
         minItems: 2
         maxItems: 2
-        items: {type: integer, minimum: 2}
-        description: two integers >= 2, inner corners per row and per column (OpenCV patternSize), e.g. [9, 6]
+        # OpenCV's board detectors need more than two inner corners each way.
+        items: {type: integer, minimum: 3}
+        description: two integers >= 3, inner corners per row and per column (OpenCV patternSize), e.g. [9, 6]
       square_mm:
         type: number
         exclusiveMinimum: 0
