@@ -8,8 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from tremor import background, io, rigid
+from tremor import background, colour, detection, io, rigid
 from tremor.calibration import StereoRig
+
+LAB = Path(__file__).resolve().parents[2] / "shared" / "data" / "lab_suturing_robot_05-04-17" / "Color_Markers" / "Background"
 
 N_FRAMES = 200
 BUMP_FRAME = 120
@@ -340,3 +342,67 @@ def test_template_from_reference_view(session):
     assert info["reference_frame"] == -1
     order, _ = _marker_order(template, session["markers"])
     assert np.median(np.linalg.norm(template - view[order], axis=1)) < 0.03
+
+
+def _moved(points, angle_deg, shift, scale=1.0):
+    angle = np.radians(angle_deg)
+    turn = scale * np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    return points @ turn.T + shift
+
+
+def test_a_template_lands_on_the_blobs_and_places_the_hidden_markers():
+    rng = np.random.default_rng(3)
+    template = np.array([[x, 0.0] for x in range(0, 500, 100)] + [[0.0, y] for y in range(100, 600, 100)]
+                        + [[x, 600.0] for x in range(100, 500, 100)]) + rng.normal(0, 5, (14, 2))
+    truth = _moved(template, 4.0, [180.0, 90.0], scale=1.01)
+    hidden = [2, 7, 11]
+    blobs = np.vstack([np.delete(truth, hidden, axis=0) + rng.normal(0, 0.3, (11, 2)), rng.uniform(0, 800, (5, 2))])
+    placed, landed = background.place_template(template, rng.permutation(blobs))
+    assert landed.sum() == 11 and not landed[hidden].any()
+    assert np.abs(placed[hidden] - truth[hidden]).max() < 1.5
+    assert np.abs(placed[~landed] - truth[~landed]).max() < 1.5 and np.abs(placed - truth).max() < 1.5
+    none, nothing = background.place_template(template, rng.uniform(0, 800, (6, 2)))
+    assert np.isnan(none).all() and not nothing.any()
+
+
+def test_template_images_start_the_layout(session):
+    """Template images of one stereo view, cropped and turned: their markers placed in the video start the layout."""
+    view = session["truth"][0]
+    crops = [_moved(session["rig"].project(view, side), 2.0, [-150.0, -60.0]) for side in ("left", "right")]
+    reference_px = background.template_reference_px(session["rig"], session["detections"], *crops)
+    template, info = background.build_template(session["rig"], session["detections"], 15, reference_px=reference_px)
+    assert len(reference_px[0]) == 15 and info["reference_frame"] == -1
+    order, _ = _marker_order(template, session["markers"])
+    assert len(set(order.tolist())) == 15
+    with pytest.raises(io.InputError, match=r"template_left.png: the left template's 15 markers land on 0 "):
+        background.template_reference_px(session["rig"], session["detections"], crops[0] * 3.0, crops[1],
+                                         source="template_left.png")
+
+
+@pytest.mark.skipif(not (LAB / "template_left.png").is_file(), reason=f"real data not present: {LAB}")
+def test_the_lab_template_places_the_markers_the_forceps_hides():
+    """The lab's left template on each annotated image's background blobs: where the forceps hides markers, they are
+    placed where the image with all 15 in view shows them (the microscope did not move between these frames)."""
+    models = colour.fit_marker_models(LAB.parent)
+    template = background.template_markers(io.read_image(LAB / "template_left.png"))
+    assert len(template) == 15
+
+    def placed_on(path):
+        blobs = detection.detect_blobs(models["background"], io.read_image(path))
+        return background.place_template(template, np.column_stack([blobs["x"], blobs["y"]]))
+
+    whole, landed = placed_on(LAB / "images" / "81.jpg")
+    assert landed.all()
+    spacing = np.median(np.sort(np.linalg.norm(whole[:, None] - whole[None], axis=2), axis=1)[:, 1])
+    hidden_any = 0
+    for path in sorted((LAB.parent / "Tool" / "images").glob("*.jpg")):
+        placed, landed = placed_on(path)
+        hidden_any += int((~landed).sum())
+        error = np.linalg.norm(placed - whole, axis=1)
+        print(f"\n{path.name}: {landed.sum()} of 15 landed, hidden ones {np.round(error[~landed], 1)} px from 81.jpg's, "
+              f"landed ones {np.round(np.median(error[landed]), 2)} px (median), at most {error.max():.1f} px; spacing "
+              f"{spacing:.0f} px")
+        # Every marker, hidden or half hidden (its blob displaced), within a tenth of the markers' spacing of where it
+        # is: the layout they start associates each with the right marker.
+        assert landed.sum() >= 11 and np.median(error[landed]) < 1.5 and error.max() < 0.1 * spacing
+    assert hidden_any >= 4

@@ -17,6 +17,7 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 from sklearn.cluster import DBSCAN
 
 from tremor import io, rigid, stereo
@@ -315,6 +316,174 @@ def _track_layout(layout: np.ndarray, points: np.ndarray, pose: np.ndarray, *, g
     if hit.sum() < min_matches or _in_a_row(layout[hit], 2 * tolerance_mm):
         return None
     return rigid.fit_rigid(layout[hit], points[assigned[hit]]), assigned
+
+
+def template_markers(image: np.ndarray, *, min_area_fraction: float = 0.2) -> np.ndarray:
+    """Marker centres of a background template image.
+
+    A template (``Color_Markers/Background/template.png``, or
+    ``template_left.png`` and ``template_right.png``) is a crop of a marker
+    probability image: the markers white on black, all of them in view.
+
+    Parameters
+    ----------
+    image : (h, w) or (h, w, c) uint8 ndarray
+        The template; of colour channels the brightest counts.
+    min_area_fraction : float
+        Regions smaller than this share of the median region are specks, not
+        markers.
+
+    Returns
+    -------
+    (m, 2) ndarray
+        Brightness-weighted centres, px of the template.
+    """
+    grey = np.asarray(image)
+    if grey.ndim == 3:
+        grey = grey[..., :3].max(axis=2)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats((grey > 127).astype(np.uint8), connectivity=8)
+    area = stats[1:, cv2.CC_STAT_AREA]
+    if len(area) == 0:
+        return np.zeros((0, 2))
+    keep = np.flatnonzero(area >= min_area_fraction * np.median(area)) + 1
+    yy, xx = np.nonzero(labels)
+    label, weight = labels[yy, xx], grey[yy, xx].astype(float)
+    total = np.bincount(label, weight, minlength=count)[keep]
+    centre = np.column_stack([np.bincount(label, weight * xx, minlength=count)[keep],
+                              np.bincount(label, weight * yy, minlength=count)[keep]])
+    return centre / total[:, None]
+
+
+def place_template(template_px: np.ndarray, blob_px: np.ndarray, *, tol_fraction: float = 0.25,
+                   snap_fraction: float = 0.1, max_scale_change: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """A template's markers carried onto one image's blobs.
+
+    The image motion is taken as a similarity (rotation, translation, a
+    scale near one: the template was cut from a frame of the same
+    microscope). Correspondences are unknown, so ``cv2.estimateAffinePartial2D``
+    alone does not apply: every pair of template markers against every pair
+    of blobs as far apart (within ``max_scale_change``) gives a hypothesis;
+    the one that lands the most markers near a blob wins, and
+    ``cv2.estimateAffinePartial2D`` refits it on those.
+
+    Parameters
+    ----------
+    template_px : (m, 2) ndarray
+        Marker centres in the template, px (:func:`template_markers`).
+    blob_px : (n, 2) ndarray
+        Blob centres in the image, px.
+    tol_fraction : float
+        A marker lands on a blob within this share of the template's median
+        nearest-neighbour spacing, while the motion is fitted.
+    snap_fraction : float
+        The same share for the final motion's markers: one this close to a
+        blob takes the blob's position.
+    max_scale_change : float
+        Largest relative change of scale from the template to the image.
+
+    Returns
+    -------
+    placed : (m, 2) ndarray
+        Every template marker in the image, px: its blob where it landed,
+        carried by the fitted motion where not (hidden); NaN when fewer than
+        half of them (and three) land: fewer land by chance on stray blobs.
+    landed : (m,) bool ndarray
+    """
+    template_px, blob_px = np.asarray(template_px, float), np.asarray(blob_px, float)
+    placed, none = np.full(template_px.shape, np.nan), np.zeros(len(template_px), dtype=bool)
+    if len(template_px) < 3 or len(blob_px) < 3:
+        return placed, none
+    tol_px = tol_fraction * float(np.median(cKDTree(template_px).query(template_px, k=2)[0][:, 1]))
+    a, b = np.triu_indices(len(template_px), 1)
+    c, d = np.nonzero(~np.eye(len(blob_px), dtype=bool))
+    ab, cd = template_px[b] - template_px[a], blob_px[d] - blob_px[c]
+    ratio = np.linalg.norm(cd, axis=1)[None] / np.linalg.norm(ab, axis=1)[:, None]
+    i, j = np.nonzero(np.abs(ratio - 1) <= max_scale_change)
+    if len(i) == 0:
+        return placed, none
+    angle = np.arctan2(cd[j, 1], cd[j, 0]) - np.arctan2(ab[i, 1], ab[i, 0])
+    scale = ratio[i, j]
+    linear = scale[:, None, None] * np.stack([np.stack([np.cos(angle), -np.sin(angle)], -1),
+                                              np.stack([np.sin(angle), np.cos(angle)], -1)], -2)
+    shift = blob_px[c[j]] - np.einsum("hij,hj->hi", linear, template_px[a[i]])
+    moved = np.einsum("hij,mj->hmi", linear, template_px) + shift[:, None]
+    needed = max(3, -(-len(template_px) // 2))
+    tree = cKDTree(blob_px)
+    distance, _ = tree.query(moved.reshape(-1, 2), distance_upper_bound=tol_px)
+    best = int(np.argmax(np.isfinite(distance).reshape(len(moved), -1).sum(axis=1)))
+    carried = moved[best]
+    for _ in range(2):
+        distance, onto = tree.query(carried, distance_upper_bound=tol_px)
+        landed = np.isfinite(distance)
+        if landed.sum() < needed:
+            return placed, none
+        motion, _ = cv2.estimateAffinePartial2D(template_px[landed], blob_px[onto[landed]], method=cv2.LMEDS)
+        if motion is None:
+            return placed, none
+        carried = template_px @ motion[:, :2].T + motion[:, 2]
+    # Snapped only where the fitted motion lands a marker close: a blob further off is a half-hidden marker's, or
+    # another object's, and the motion carries the marker better (on the lab's images 3-6.5 px off where hidden).
+    distance, onto = tree.query(carried, distance_upper_bound=snap_fraction * tol_px / tol_fraction)
+    landed = np.isfinite(distance)
+    if landed.sum() < needed:
+        return placed, none
+    placed = np.where(landed[:, None], blob_px[np.minimum(onto, len(blob_px) - 1)], carried)
+    return placed, landed
+
+
+def template_reference_px(rig: StereoRig, detections: Mapping[str, Any], template_left_px: np.ndarray,
+                          template_right_px: np.ndarray, *, max_epipolar_px: float = 2.0,
+                          source: str = "Color_Markers/Background/template*.png") -> tuple[np.ndarray, np.ndarray]:
+    """The templates' markers placed in one stereo view: the start of the background's layout.
+
+    Each camera's template is placed (:func:`place_template`) on the frame
+    with the most background blobs in both cameras, and the placed markers
+    are paired by the epipolar constraint.
+
+    Parameters
+    ----------
+    rig : StereoRig
+    detections : mapping
+        As read from detections.h5.
+    template_left_px, template_right_px : (m, 2) ndarray
+        Marker centres of each camera's template, px of the template.
+    max_epipolar_px : float
+        Of :func:`stereo.match_epipolar`.
+    source : str
+        The template files, as an error names them.
+
+    Returns
+    -------
+    (left (k, 2), right (k, 2)) ndarray
+        Paired distorted pixels of that frame, for :func:`build_template`'s
+        ``reference_px``.
+
+    Raises
+    ------
+    io.InputError
+        When a template lands on fewer than three blobs, or fewer than
+        three of its markers pair.
+    """
+    left, right = blobs(detections, "left", "background"), blobs(detections, "right", "background")
+    n_frames = frame_count(detections)
+    counts = np.minimum(np.bincount(left["frame"], minlength=n_frames), np.bincount(right["frame"], minlength=n_frames))
+    frame = int(np.argmax(counts))
+    placed = []
+    for side, found, template in (("left", left, template_left_px), ("right", right, template_right_px)):
+        here, landed = place_template(template, found["xy"][found["frame"] == frame])
+        if not np.isfinite(here).all():
+            raise io.InputError(
+                f"{source}: the {side} template's {len(template)} markers land on {landed.sum()} of the "
+                f"{counts[frame]} or more background blobs of frame {frame} (expected half of them or more: the "
+                "template a crop of a marker probability image of this microscope, at its scale)")
+        placed.append(here)
+    pairs = stereo.match_epipolar(rig, placed[0], placed[1], max_epipolar_px=max_epipolar_px)
+    if len(pairs) < 3:
+        raise io.InputError(
+            f"{source}: of the templates' {len(placed[0])} and {len(placed[1])} markers placed on frame {frame}, "
+            f"{len(pairs)} pair across the cameras (expected 3 or more within {max_epipolar_px:g} px of their "
+            "epipolar lines: the left and right templates cut from one stereo view)")
+    return placed[0][pairs[:, 0]], placed[1][pairs[:, 1]]
 
 
 def build_template(
@@ -794,6 +963,8 @@ def locate_markers(
     *,
     template: np.ndarray | None = None,
     reference_px: tuple[np.ndarray, np.ndarray] | None = None,
+    template_images_px: tuple[np.ndarray, np.ndarray] | None = None,
+    template_source: str = "Color_Markers/Background/template*.png",
     max_epipolar_px: float = 2.0,
     min_disparity_px: float | None = None,
     max_disparity_px: float | None = None,
@@ -826,6 +997,12 @@ def locate_markers(
     template : (m, 3) ndarray, optional
         A known layout; else built by :func:`build_template`
         (from ``reference_px`` when given).
+    template_images_px : (left (m, 2), right (m, 2)) ndarray, optional
+        Marker centres of the session's template images (:func:`template_markers`),
+        px of each template: without ``reference_px``, placed in the video
+        (:func:`template_reference_px`) to start the layout.
+    template_source : str
+        The template files, as an error names them.
     Other parameters are those of :func:`stereo.match_epipolar`,
     :func:`build_template` and :func:`fit_background`.
 
@@ -843,6 +1020,9 @@ def locate_markers(
                                 _FrameBlobs(rig, detections, "right", "background", n_frames),
                                 depth_gate_mm=depth_gate_mm, max_epipolar_px=max_epipolar_px)
     start_pose = None
+    if template is None and reference_px is None and template_images_px is not None:
+        reference_px = template_reference_px(rig, detections, *template_images_px, max_epipolar_px=max_epipolar_px,
+                                             source=template_source)
     if template is None:
         template, info = build_template(rig, detections, marker_count, reference_px=reference_px,
                                         max_frames=template_frames, max_epipolar_px=max_epipolar_px,

@@ -363,6 +363,20 @@ def _check_annotation(image_path: Path, mask_path: Path, session_dir: Path,
     return problems
 
 
+def background_templates(session_dir: str | os.PathLike) -> tuple[Path, Path] | None:
+    """The optional background template images of a session, (left, right), or None.
+
+    ``template_left.png`` and ``template_right.png`` where both are there;
+    else ``template.png`` for both cameras.
+    """
+    base = Path(session_dir) / "Color_Markers" / "Background"
+    left, right = base / "template_left.png", base / "template_right.png"
+    if left.is_file() and right.is_file():
+        return left, right
+    single = base / "template.png"
+    return (single, single) if single.is_file() else None
+
+
 def _check_templates(session_dir: Path) -> list[str]:
     base = session_dir / "Color_Markers" / "Background"
     left, right = base / "template_left.png", base / "template_right.png"

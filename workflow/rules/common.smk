@@ -106,6 +106,14 @@ def session_file(relative):
     return lambda wildcards: SESSIONS[wildcards.session] / relative
 
 
+def background_templates(wildcards):
+    """Input function: the session's optional background template images (none for a simulated session)."""
+    if wildcards.session in DEMO_SESSIONS:
+        return []
+    found = session_check.background_templates(SESSIONS[wildcards.session])
+    return sorted({str(path) for path in found}) if found else []
+
+
 def _files_below(folder):
     return sorted(str(path) for path in Path(folder).rglob("*") if path.is_file())
 

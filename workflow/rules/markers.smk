@@ -83,6 +83,7 @@ rule points3d:
         detections=result("detections.h5"),
         calibration=result("calibration.h5"),
         session_yaml=session_file("session.yaml"),
+        templates=background_templates,
     output:
         result("points3d.h5"),
     params:
