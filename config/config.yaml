@@ -81,6 +81,7 @@ spectrum:
   band_hz: [4.0, 12.0]            # tremor band; 4-12 Hz is physiological tremor, clear of 15 Hz Nyquist at 30 fps
   voluntary_cutoff_hz: 2.0        # motion below this is intentional and removed
   max_gap_s: 0.1                  # gaps up to this long are interpolated; longer ones split segments
+  filter_order: 8                 # Butterworth order of the band-pass (run both ways): a tone 0.5 Hz inside an edge keeps 94-98 % of its band RMS (order 4: 81-87 %)
 
 figures:
   marker_frame: null              # frame of the marker-distance figure; null: the first with the most markers placed

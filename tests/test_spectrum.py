@@ -75,6 +75,18 @@ def test_band_rms_of_a_sinusoid_in_and_out_of_the_band(fps):
     assert tremor_spectrum(outside, fps).band_rms_mm < 0.01 * 2.0 / math.sqrt(2)
 
 
+def test_a_tremor_near_the_band_edges_keeps_its_band_rms():
+    """A Parkinsonian tremor at 4.5-5 Hz sits near the 4 Hz edge: the band-pass must not cut it (order 4 did: 0.81 at
+    4.5 Hz, 0.95 at 5 Hz, 0.87 at 11.5 Hz); either edge itself halves a tone whatever the filter."""
+    read = {}
+    for freq in np.arange(4.5, 11.75, 0.5):
+        _, xyz = sinusoid(30.0, freq_hz=freq)
+        read[float(freq)] = tremor_spectrum(xyz, 30.0).band_rms_mm / (0.1 / np.sqrt(2))
+    print(f"\nband RMS over the true one, by tone frequency: { {f: round(r, 3) for f, r in read.items()} }")
+    assert all(abs(r - 1) <= 0.015 for f, r in read.items() if 5.0 <= f <= 11.0), read
+    assert min(read.values()) >= 0.93, read
+
+
 def test_noise_floor_is_what_noise_of_that_covariance_reads():
     """Per-frame covariance (depth noise growing, the axes turning, gaps) -> the band RMS noise alone shows."""
     fps, n = 30.0, 300

@@ -111,6 +111,7 @@ properties:
         maxItems: 2
       voluntary_cutoff_hz: {type: number, exclusiveMinimum: 0}
       max_gap_s: {type: number, minimum: 0}
+      filter_order: {type: integer, minimum: 1, maximum: 12}
   figures:
     type: object
     additionalProperties: false
