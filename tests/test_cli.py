@@ -49,6 +49,27 @@ def test_validate_passes_a_whole_folder_and_names_what_is_missing(session, capsy
     assert code == 1 and any("left_video" in str(problem) for problem in problems)
 
 
+def test_validate_merges_the_study_defaults(session, capsys, tmp_path):
+    """A session.yaml that leaves the board to the study's session_defaults passes with the study's config."""
+    folder, meta = session
+    lean = tmp_path / "S09"
+    lean.mkdir()
+    for item in folder.iterdir():
+        (lean / item.name).symlink_to(item)
+    (lean / "session.yaml").unlink()
+    (lean / "session.yaml").write_text("condition: manual\nbackground: {marker_count: %d}\n"
+                                       % meta["background"]["marker_count"])
+    code, out, _ = run(capsys, "validate", lean)
+    assert code == 1 and "checkerboard" in out
+    config = tmp_path / "config.yaml"
+    config.write_text(f"session_defaults: {{checkerboard: {json.dumps(meta['checkerboard'])}}}\n")
+    code, out, _ = run(capsys, "validate", lean, "--config", config)
+    assert code == 0 and "no problem found" in out, out
+    config.write_text("results_dir: out\n")
+    code, _, err = run(capsys, "validate", lean, "--config", config)
+    assert code == 1 and f"{config}: expected a study config with a session_defaults mapping" in err
+
+
 def test_calibrate_reports_and_writes_the_rig(session, capsys, tmp_path):
     folder, meta = session
     board = "x".join(str(n) for n in meta["checkerboard"]["inner_corners"])

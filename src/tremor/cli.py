@@ -55,7 +55,14 @@ def _print(args: argparse.Namespace, payload: dict, lines: list[str]) -> None:
 def cmd_validate(args: argparse.Namespace) -> int:
     from tremor import validate
 
-    problems = validate.validate_session(args.session_dir)
+    defaults = None
+    if args.config is not None:
+        study = io.load_yaml(args.config)
+        defaults = study.get("session_defaults") if isinstance(study, dict) else None
+        if not isinstance(defaults, dict):
+            raise io.InputError(f"{args.config}: expected a study config with a session_defaults mapping (as in "
+                                "config/config.yaml)")
+    problems = validate.validate_session(args.session_dir, defaults)
     if args.json:
         print(json.dumps({"session_dir": str(args.session_dir), "problems": problems}, indent=2))
     elif problems:
@@ -176,6 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("validate", help="check a session folder against the data contract")
     p.add_argument("session_dir", type=Path)
+    p.add_argument("--config", type=Path, help="the study's config file, whose session_defaults the folder's "
+                   "session.yaml is merged over (as the workflow does)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=cmd_validate)
 
