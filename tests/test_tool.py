@@ -391,7 +391,12 @@ def test_write_trajectory(tmp_path, moving):
                                  fps=FPS)
     data, attrs = io.read_h5(path)
     assert data["xyz"].shape == (N_FRAMES, 3) and data["xyz_raw"].shape == (N_FRAMES, 3)
-    assert attrs["fps"] == FPS and attrs["session"] == "s"
+    assert attrs["fps"] == FPS and attrs["session"] == "s" and "tool_model" not in data
+    path = tool.write_trajectory(tmp_path / "modelled.h5", moving["traj"], session="s", params={}, fps=FPS,
+                                 model=moving["model"])
+    data, attrs = io.read_h5(path)
+    np.testing.assert_array_equal(data["tool_model"], moving["model"])
+    assert attrs["model_markers"] == len(moving["model"])
 
 
 def shaft_scene(rig, *, n=240, seed=0, subsets=((0, 1, 2), (1, 2, 3), (2, 3, 4), (0, 1, 3), (1, 3, 4)), every=15):

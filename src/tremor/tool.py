@@ -1596,8 +1596,14 @@ def trajectory(
 
 
 def write_trajectory(path: str | os.PathLike, traj: Mapping[str, Any], *, session: str,
-                     params: Mapping[str, Any], fps: float) -> os.PathLike:
-    """Write trajectory.h5: ``xyz``, ``xyz_raw``, ``xyz_covariance`` (when given), the per-frame flags, attr ``fps``."""
+                     params: Mapping[str, Any], fps: float, model: np.ndarray | None = None) -> os.PathLike:
+    """Write trajectory.h5: ``xyz``, ``xyz_raw``, ``xyz_covariance`` (when given), the per-frame flags, attr ``fps``.
+
+    With ``model`` ((m, 3) mm, the instrument's markers in its own
+    coordinates, of which ``xyz`` is the centroid) also ``tool_model`` and
+    the attribute ``model_markers``: a marker never seen with the others is
+    not in it, and the centroid is then that of the ``m`` modelled.
+    """
     datasets = {
         "xyz": np.asarray(traj["xyz"], dtype=float),
         "xyz_raw": np.asarray(traj["xyz_raw"], dtype=float),
@@ -1609,4 +1615,7 @@ def write_trajectory(path: str | os.PathLike, traj: Mapping[str, Any], *, sessio
         datasets["xyz_covariance"] = np.asarray(traj["xyz_covariance"], dtype=float)
     attrs = {"fps": float(fps), "method": str(traj.get("method", "rigid_model")),
              "insufficient": bool(traj.get("insufficient", False))}
+    if model is not None:
+        datasets["tool_model"] = np.asarray(model, dtype=float).reshape(-1, 3)
+        attrs["model_markers"] = len(datasets["tool_model"])
     return io.write_h5(path, datasets, session=session, params=params, attrs=attrs)

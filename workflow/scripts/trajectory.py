@@ -25,4 +25,5 @@ track = tool.track_tool(
     turn_smoothness_deg=params["turn_smoothness_deg"], **observations,
 )
 path = tool.trajectory(track, T_to_first, fps, method=params["method"], tool_xyz=points["tool_xyz"], tool_frame=points["tool_frame"])
-tool.write_trajectory(snakemake.output[0], path, session=session, params=params, fps=fps)
+tool.write_trajectory(snakemake.output[0], path, session=session, params=params, fps=fps,
+                      model=model if params["method"] == "rigid_model" else None)
