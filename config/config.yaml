@@ -1,5 +1,8 @@
 # Study configuration. Any key can be overridden on the command line, e.g.
 #   snakemake -j2 --config experiments_dir=/data/study results_dir=/data/out
+# Snakemake reads a nested value given with --config as text (spectrum={band_hz: [4, 9]}
+# arrives as ['4', '9'] and is refused), so stage settings go in a file:
+#   snakemake -j2 --configfile my_study.yaml     (holding e.g. spectrum: {band_hz: [4.0, 9.0]})
 # Validated against workflow/schemas/config.schema.yaml before any job runs.
 
 # Where session folders are found (every folder below with a session.yaml)

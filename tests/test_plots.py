@@ -92,6 +92,16 @@ def test_spectrum(tmp_path):
         plots.spectrum_figure(tmp_path / "x.png", freq, per_axis, total, (4.0, 12.0), truth_amplitude_sum_mm=total[:5])
 
 
+def test_spectrum_of_an_insufficient_session(tmp_path):
+    # A session too short for the band has an all-NaN spectrum (spectrum.tremor_spectrum's insufficient result).
+    freq = np.linspace(0, FPS / 2, 11)
+    empty = np.full((11, 3), np.nan)
+    _png(plots.spectrum_figure(tmp_path / "s.png", freq, empty, empty[:, 0], (4.0, 12.0),
+                               truth_amplitude_sum_mm=empty[:, 0], true_tremor_freq_hz=9.5))
+    _png(plots.spectrum_figure(tmp_path / "n.png", freq, empty, empty[:, 0], (4.0, 12.0),
+                               note="the longest stretch has 20 samples"))
+
+
 def _rows():
     values = {("S01", "manual"): 0.05, ("S01", "robot"): 0.01, ("S02", "manual"): 0.04, ("S02", "robot"): 0.02,
               ("S03", "manual"): 0.06}

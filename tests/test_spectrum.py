@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from tremor import io
-from tremor.spectrum import (band_rms_above_floor, load_covariance, load_trajectory, noise_floor, tremor_spectrum,
-                             write_spectrum)
+from tremor.spectrum import (band_problem, band_rms_above_floor, load_covariance, load_trajectory, noise_floor,
+                             tremor_spectrum, write_spectrum)
 
 KIEL = Path(__file__).resolve().parents[2] / "shared" / "data" / "tremor_kiel_omc_imu"
 
@@ -136,6 +136,23 @@ def test_band_limits_the_peak_search():
     wide = tremor_spectrum(xyz, 30.0, band_hz=(5, 15))  # the original's band: up to Nyquist
     assert wide.peak_freq_hz == pytest.approx(13.0, rel=0.02)
     assert wide.peak_amplitude_mm == pytest.approx(0.3, rel=0.02)
+
+
+def test_a_line_just_below_the_band_reports_a_peak_inside_it():
+    # A 3.9 Hz line's flank is the largest thing in a 4-9 Hz band; climbing it must not leave the band
+    # (a 90-frame 20 fps session of the simulator read 3.92 Hz).
+    t, xyz = sinusoid(20.0, freq_hz=3.9, amplitude_mm=0.1, seconds=4.5)
+    xyz += np.random.default_rng(1).normal(scale=0.002, size=xyz.shape)
+    result = tremor_spectrum(xyz, 20.0, band_hz=(4, 9))
+    assert 4.0 <= result.peak_freq_hz <= 9.0
+    assert result.peak_amplitude_mm == pytest.approx(np.interp(result.peak_freq_hz, result.freq_hz,
+                                                               result.amplitude_sum_mm))
+
+
+def test_band_problem_names_the_rate_the_limit_and_the_setting():
+    assert band_problem(30.0, (4, 12), fps_source="left_video.avi: frame rate") == ""
+    message = band_problem(20.0, (4, 12), fps_source="left_video.avi: frame rate")
+    assert "left_video.avi: frame rate 20 fps" in message and "10 Hz" in message and "spectrum.band_hz" in message
 
 
 def test_too_short_segments_are_insufficient_not_an_error():

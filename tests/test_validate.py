@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import render_frame
+from conftest import render_board, render_frame
 from tremor import io
 from tremor.validate import SESSION_SCHEMA_PATH, format_problems, load_session, validate_session
 
@@ -201,6 +201,16 @@ def test_calibration_image_without_partner(tmp_path, make_session):
     problem = only_problem(session_dir)
     assert problem.startswith("Calibration/Left_Imgs") and "2.png" in problem and "Right_Imgs" in problem
     assert "1.png" not in problem
+
+
+def test_calibration_views_of_another_size_than_the_video(tmp_path, make_session):
+    # Views at 2x the video's size used to pass, then stop the points3d job blaming background.marker_count.
+    session_dir = make_session(tmp_path)
+    for path in (session_dir / "Calibration").glob("*/*.png"):
+        cv2.imwrite(str(path), render_board((128, 96), square_px=16))
+    problems = validate_session(session_dir)
+    assert [p.split(":")[0] for p in problems] == ["Calibration/Left_Imgs/1.png", "Calibration/Right_Imgs/1.png"]
+    assert "image size 128x96 differs from the videos' 64x48" in problems[0]
 
 
 def test_fewer_than_three_pairs(tmp_path, make_session):

@@ -99,6 +99,32 @@ def test_a_session_named_like_the_study_outputs_is_refused(tmp_path, make_sessio
     assert dry.returncode != 0 and "'study' is where the workflow writes the study's own outputs" in output
 
 
+def test_a_brace_in_a_session_folder_name_is_named(tmp_path):
+    # It used to stop with Snakemake's "Wildcards in input files cannot be determined from output files: '2'".
+    work = _workflow_copy(tmp_path)
+    session = work / "experiments" / "S01{2}"
+    session.mkdir()
+    (session / "session.yaml").write_text("condition: manual\n")
+    dry = _run(work, "-n", "--config", "demo=false")
+    assert dry.returncode != 0
+    output = dry.stderr + dry.stdout
+    assert "S01{2}" in output and "brace" in output and "WildcardError" not in output
+
+
+def test_a_frame_rate_below_the_band_stops_before_any_job(tmp_path):
+    # At 20 fps the Nyquist limit (10 Hz) cuts the default 4-12 Hz band: it used to stop at the spectrum, videos done.
+    work = _workflow_copy(tmp_path)
+    session = work / "experiments" / "slow_camera"
+    session.mkdir()
+    (session / "session.yaml").write_text("condition: manual\nfps: 20\n"
+                                          "checkerboard: {inner_corners: [9, 6], square_mm: 2.0}\n"
+                                          "background: {marker_count: 15}\n")
+    dry = _run(work, "-n", "--config", "demo=false")
+    assert dry.returncode != 0
+    output = dry.stderr + dry.stdout
+    assert "slow_camera" in output and "session.yaml: key 'fps' 20 fps" in output and "spectrum.band_hz" in output
+
+
 # What each kind of change may rerun, in the rules' own names.
 STUDY_RULES = {"study_table", "report_tables", "study_figures", "study_report", "all"}
 SPECTRUM_AND_AFTER = {"spectrum", "session_figures", "summary"} | STUDY_RULES

@@ -338,10 +338,13 @@ def log_to(path: str | os.PathLike) -> None:
 
     Used by the workflow's scripts. An :class:`InputError` is reported as its
     message alone, since it already says what is wrong with the user's data;
-    any other error keeps its traceback for the developers.
+    any other error keeps its traceback for the developers. Warnings (a
+    marker never seen, an instrument not modelled) go to the log too, as
+    their message alone.
     """
     import logging
     import sys
+    import warnings
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     logging.basicConfig(
@@ -358,3 +361,9 @@ def log_to(path: str | os.PathLike) -> None:
             logging.getLogger("tremor").error("unexpected error", exc_info=(kind, error, trace))
 
     sys.excepthook = report
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        logging.getLogger("tremor").warning("%s", message)
+
+    # Without this a warning reached only Snakemake's console, interleaved across jobs, never the session's log.
+    warnings.showwarning = show

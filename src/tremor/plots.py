@@ -415,6 +415,7 @@ def spectrum_figure(
     truth_amplitude_sum_mm: np.ndarray | None = None,
     truth_freq_hz: np.ndarray | None = None,
     true_tremor_freq_hz: float | None = None,
+    note: str = "",
     title: str = "",
 ) -> Path:
     """The amplitude spectrum per axis and summed, the tremor band shaded and the peak marked.
@@ -439,6 +440,9 @@ def spectrum_figure(
         Its frequencies, Hz; ``freq_hz`` when None.
     true_tremor_freq_hz : float, optional
         The simulated tremor frequency, Hz.
+    note : str
+        Written across the plots when there is no spectrum to draw (an
+        insufficient session's reason).
     title : str
         Figure title.
     """
@@ -466,8 +470,16 @@ def spectrum_figure(
             ax.axvline(true_tremor_freq_hz, color="tab:red", ls=":", label=f"true tremor {true_tremor_freq_hz:.2f} Hz")
         ax.set_xlabel("frequency (Hz)")
         ax.set_ylabel("amplitude (mm)")
-    axes[0].set_yscale("log")
-    axes[0].set_title("whole spectrum (log scale)", fontsize=10)
+    drawn = [amplitude_mm, amplitude_sum_mm] + ([] if truth is None else [truth])
+    # An insufficient session's spectrum is all NaN: a log axis has nothing to scale to.
+    if any(np.any(np.isfinite(values) & (values > 0)) for values in drawn):
+        axes[0].set_yscale("log")
+        axes[0].set_title("whole spectrum (log scale)", fontsize=10)
+    else:
+        for ax in axes:
+            ax.text(0.5, 0.5, _wrap(f"no spectrum: {note}" if note else "no spectrum", 50), transform=ax.transAxes,
+                    ha="center", va="center", fontsize=9)
+        axes[0].set_title("whole spectrum", fontsize=10)
     axes[1].set_xlim(low, freq_hz[-1] if len(freq_hz) else high)
     axes[1].set_title("from the band's lower edge (linear scale)", fontsize=10)
     axes[1].legend(fontsize=7, loc="upper right")
@@ -531,7 +543,7 @@ def study_spectra_figure(
 
 def _comparison_line(comparison: Mapping | None) -> str:
     if not comparison or not comparison.get("test"):
-        return (comparison or {}).get("conclusion", "not compared")
+        return "not compared"  # why is the conclusion, written under the plot
     n = ", ".join(f"{g} {k}" for g, k in comparison["n"].items())
     pairs = f", {comparison['n_pairs']} pairs" if comparison.get("n_pairs") else ""
     return (f"{comparison['test']}: n = {n}{pairs}; p = {comparison['p_value']:.3g}, "

@@ -315,6 +315,30 @@ def _welch(segments: list[np.ndarray], fps: float, nperseg: int) -> tuple[np.nda
     return freq, total / weight
 
 
+def band_problem(fps: float, band_hz, *, fps_source: str, band_source: str = "spectrum.band_hz") -> str:
+    """Why a tremor band cannot be analysed at a frame rate ('' when it can).
+
+    Checked before a study runs, so that a session whose Nyquist limit
+    (fps / 2) lies below the band stops the workflow before its videos are
+    processed rather than at its spectrum.
+
+    Parameters
+    ----------
+    fps : float
+        Frame rate, Hz.
+    band_hz : (2,) sequence
+        Tremor band, Hz.
+    fps_source, band_source : str
+        Where the frame rate and the band were set, as the message names them.
+    """
+    band = [float(edge) for edge in band_hz]
+    if not fps > 0 or band[1] <= fps / 2:
+        return ""
+    return (f"{fps_source} {fps:g} fps puts the Nyquist limit at {fps / 2:g} Hz, below the upper edge of the tremor "
+            f"band {band_source} {band} Hz (expected a band inside 0-{fps / 2:g} Hz at this rate: set {band_source} "
+            "in the study config for every session, or fps in session.yaml if the video's rate is wrong)")
+
+
 def tremor_peak(
     freq_hz: np.ndarray,
     amplitude_sum_mm: np.ndarray,
@@ -341,7 +365,8 @@ def tremor_peak(
     peak_freq_hz, peak_amplitude_mm : float
         The frequency where ``amplitude_sum_mm`` rises most above its
         background (in mm) in the band, moved to the local maximum of
-        ``amplitude_sum_mm``, and the amplitude there.
+        ``amplitude_sum_mm`` (not beyond the band's edges), and the
+        amplitude there.
     """
     step = freq_hz[1] - freq_hz[0]
     size = max(3, int(round(background_width_hz / step)) | 1)
@@ -350,10 +375,12 @@ def tremor_peak(
     if in_band.size == 0:
         in_band = np.array([np.argmin(np.abs(freq_hz - np.mean(band_hz)))])
     best = in_band[np.argmax(amplitude_sum_mm[in_band] - background[in_band])]
-    # Climb to the top of the line, so the amplitude reported is the amplitude at the peak.
-    while 0 < best < len(freq_hz) - 1 and amplitude_sum_mm[best + 1] > amplitude_sum_mm[best]:
+    # Climb to the top of the line, so the amplitude reported is the amplitude at the peak; a line
+    # topping out beyond the band's edge stops there (the peak is the band's, CONTRACT section 3).
+    first, last = in_band[0], in_band[-1]
+    while best < last and amplitude_sum_mm[best + 1] > amplitude_sum_mm[best]:
         best += 1
-    while best > 0 and amplitude_sum_mm[best - 1] > amplitude_sum_mm[best]:
+    while best > first and amplitude_sum_mm[best - 1] > amplitude_sum_mm[best]:
         best -= 1
     return float(freq_hz[best]), float(amplitude_sum_mm[best])
 

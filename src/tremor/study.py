@@ -5,6 +5,7 @@ import csv
 import json
 import math
 import os
+from collections import Counter
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -53,8 +54,27 @@ def write_table(path: str | os.PathLike, rows: list[dict[str, Any]]) -> None:
     os.replace(tmp, path)
 
 
+def comparison_groups(rows: list[dict[str, Any]], preferred: tuple[str, str] = ("manual", "robot")) -> tuple[str, str]:
+    """The two conditions a study compares, first the one the second is measured against.
+
+    ``preferred`` (manual against robot) where the study has both; otherwise
+    a study of exactly two conditions compares those two (a preferred one
+    keeps its place: hand against robot, manual against assisted; others in
+    alphabetical order), since the contract lets a study name its groups.
+    Any other study keeps ``preferred`` and is reported as not compared.
+    """
+    present = sorted({str(r["condition"]) for r in rows if r.get("condition") is not None})
+    if set(preferred) <= set(present) or len(present) != 2:
+        return preferred
+    if preferred[0] in present or preferred[1] in present:
+        known = next(c for c in present if c in preferred)
+        other = next(c for c in present if c != known)
+        return (known, other) if known == preferred[0] else (other, known)
+    return present[0], present[1]
+
+
 def compare_conditions(
-    rows: list[dict[str, Any]], measure: str, *, groups: tuple[str, str] = ("manual", "robot"), alpha: float = 0.05
+    rows: list[dict[str, Any]], measure: str, *, groups: tuple[str, str] | None = None, alpha: float = 0.05
 ) -> dict[str, Any]:
     """Compare one measure between two conditions with the test the design allows.
 
@@ -64,13 +84,21 @@ def compare_conditions(
     left out. The effect size is the rank-biserial correlation (positive when
     the first group is larger).
 
+    Parameters
+    ----------
+    groups : (2,) tuple of str, optional
+        The conditions compared; :func:`comparison_groups` of the rows when
+        None.
+
     Returns
     -------
     dict
         ``test``, ``n`` per group (and ``n_pairs``), ``medians``, ``statistic``,
         ``p_value``, ``effect_size``, ``min_possible_p`` (the smallest p the
-        test can give at this n), ``conclusion`` (a sentence).
+        test can give at this n), ``left_out`` (sessions of the groups marked
+        insufficient or without a value), ``conclusion`` (a sentence).
     """
+    groups = comparison_groups(rows) if groups is None else tuple(groups)
     first, second = groups
     valid = [r for r in rows if r.get(measure) is not None and not r.get("insufficient")]
     values = {g: [float(r[measure]) for r in valid if r.get("condition") == g] for g in groups}
@@ -79,11 +107,14 @@ def compare_conditions(
         if r.get("subject") and r.get("condition") in groups:
             by_subject.setdefault(r["subject"], {}).setdefault(r["condition"], []).append(float(r[measure]))
     pairs = [(np.mean(v[first]), np.mean(v[second])) for v in by_subject.values() if first in v and second in v]
+    left_out = sorted(str(r.get("session")) for r in rows if r.get("condition") in groups and r not in valid)
     out: dict[str, Any] = {
         "measure": measure,
         "n": {g: len(values[g]) for g in groups},
         "medians": {g: (float(np.median(values[g])) if values[g] else None) for g in groups},
+        "left_out": left_out,
     }
+    dropped = (f" Left out (insufficient or no value): {', '.join(left_out)}." if left_out else "")
     if len(pairs) >= 2 and len(pairs) >= min(len(values[first]), len(values[second])):
         a, b = np.array(pairs).T
         diff = a - b
@@ -107,9 +138,12 @@ def compare_conditions(
         out["min_possible_p"] = float(2.0 / math.comb(n1 + n2, n1))
     else:
         out.update(test=None, statistic=None, p_value=None, effect_size=None, min_possible_p=None)
-        out["conclusion"] = f"{measure}: not compared: each condition needs at least one session with a value"
+        found = Counter(str(r.get("condition")) for r in valid)
+        have = ", ".join(f"{found[c]} {c}" for c in sorted({*groups, *found})) or "none"
+        out["conclusion"] = (f"{measure}: not compared: {first} against {second} needs at least one session with a "
+                             f"value in each; sessions with a value: {have}.{dropped}")
         return out
-    out["conclusion"] = _conclusion(out, first, second, alpha)
+    out["conclusion"] = _conclusion(out, first, second, alpha) + dropped
     return out
 
 

@@ -212,7 +212,7 @@ def validate_session(session_dir: str | os.PathLike, defaults: Mapping[str, Any]
     return [
         *problems,
         *video_problems,
-        *_check_calibration(session_dir),
+        *_check_calibration(session_dir, video_size),
         *_check_colour_markers(session_dir, video_size),
         *_check_templates(session_dir),
     ]
@@ -265,7 +265,7 @@ def _check_videos(session_dir: Path, *, fps_given: bool) -> tuple[list[str], tup
     return problems, size
 
 
-def _check_calibration(session_dir: Path) -> list[str]:
+def _check_calibration(session_dir: Path, video_size: tuple[int, int] | None = None) -> list[str]:
     try:
         left_dir, right_dir = io.calibration_folders(session_dir)
     except io.InputError:
@@ -289,12 +289,23 @@ def _check_calibration(session_dir: Path) -> list[str]:
         if alone:
             problems.append(f"{_rel(folder, session_dir)}: {_names(alone)} without a partner of the same number "
                             f"in {_rel(other, session_dir)}")
-    pairs = 0
-    for n in left.keys() & right.keys():
+    pairs, readable = 0, []
+    for n in sorted(left.keys() & right.keys()):
         # The reduced decode proves a file is an image at a fraction of the full decode's cost.
         unreadable = [p for p in (left[n], right[n]) if cv2.imread(str(p), cv2.IMREAD_REDUCED_GRAYSCALE_8) is None]
         problems.extend(f"{_rel(p, session_dir)}: cannot read this file as an image" for p in unreadable)
         pairs += not unreadable
+        if not unreadable:
+            readable.append(n)
+    if readable and video_size is not None:
+        # The camera matrices hold for the image size they were fitted at; a calibration at another size
+        # used to stop at the background markers, blaming background.marker_count.
+        for path in (left[readable[0]], right[readable[0]]):
+            image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+            if image is not None and (image.shape[1], image.shape[0]) != video_size:
+                problems.append(f"{_rel(path, session_dir)}: image size {image.shape[1]}x{image.shape[0]} differs "
+                                f"from the videos' {_size(video_size)} (expected checkerboard views at the videos' "
+                                "size: the calibration holds for the size it was made at)")
     if pairs < MIN_CALIBRATION_PAIRS:
         problems.append(f"{_rel(left_dir.parent, session_dir)}: {pairs} readable left/right calibration "
                         f"pair{'s' if pairs != 1 else ''} (expected at least {MIN_CALIBRATION_PAIRS} checkerboard "

@@ -10,6 +10,7 @@ from snakemake.utils import validate
 
 from tremor import detection as tremor_detection
 from tremor import io as tremor_io
+from tremor import spectrum as tremor_spectrum
 from tremor import validate as session_check
 
 
@@ -62,6 +63,11 @@ def discover_sessions(root):
                     f"session folder {folder}: {name!r} is where the workflow writes the study's own "
                     f"{RESERVED_NAMES[name]} ({RESULTS / name}); rename the folder"
                 )
+            if "{" in name or "}" in name:
+                raise WorkflowError(
+                    f"session folder {folder}: its name holds a brace, which Snakemake reads as a wildcard; "
+                    "rename the folder (any other character may be used)"
+                )
             if name in found:
                 raise WorkflowError(
                     f"two session folders are both named {name!r}: {found[name]} and {folder}; "
@@ -83,6 +89,21 @@ if not SESSIONS:
         "set experiments_dir, or demo: true for the simulated demo study"
     )
 
+
+def _band_problems(folder, meta):
+    """The study's tremor band against a session's Nyquist limit, here rather than at its spectrum, after its videos."""
+    if meta.get("fps") is not None:
+        own = "fps" in (tremor_io.load_yaml(folder / "session.yaml") or {})
+        fps, source = meta["fps"], f"{'session.yaml' if own else 'config session_defaults'}: key 'fps'"
+    else:
+        try:
+            fps, source = tremor_io.video_info(folder / "left_video.avi")["fps"], "left_video.avi: frame rate"
+        except tremor_io.InputError:
+            return []  # the validation job reports it by name
+    problem = tremor_spectrum.band_problem(fps, config["spectrum"]["band_hz"], fps_source=source)
+    return [session_check.format_problems(folder, [problem])] if problem else []
+
+
 # session.yaml is checked before any job runs; simulated sessions do not
 # exist yet at this point and are checked by the first job that reads them.
 SESSION_META = {}
@@ -93,6 +114,8 @@ for name, folder in SESSIONS.items():
             SESSION_META[name] = session_check.load_session(folder, config["session_defaults"])
         except tremor_io.InputError as error:
             _problems.append(str(error))
+            continue
+        _problems.extend(_band_problems(folder, SESSION_META[name]))
 if _problems:
     raise WorkflowError("\n".join(_problems))
 

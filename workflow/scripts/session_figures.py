@@ -33,5 +33,6 @@ plots.spectrum_figure(
     truth_amplitude_sum_mm=None if truth_spectrum is None else truth_spectrum.amplitude_sum_mm,
     truth_freq_hz=None if truth_spectrum is None else truth_spectrum.freq_hz,
     true_tremor_freq_hz=None if truth_attrs is None else truth_attrs["tremor_freq_hz"],
+    note=str(analysis_attrs.get("reason") or ""),
     title=f"{session}: tremor spectrum",
 )
