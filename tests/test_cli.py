@@ -179,6 +179,14 @@ def test_an_output_that_cannot_be_written_is_a_message_not_a_traceback(capsys, t
     assert code == 1 and out == "" and err.startswith("tremor simulate: ") and "a_file" in err
 
 
+def test_a_band_above_the_nyquist_limit_names_the_option(capsys, tmp_path):
+    trajectory = tmp_path / "slow.csv"
+    trajectory.write_text("x,y,z\n" + "".join(f"{np.sin(i)},0,0\n" for i in range(200)))
+    code, out, err = run(capsys, "spectrum", trajectory, "--fps", 20, "--band", 4, 12)
+    assert code == 1 and out == ""
+    assert err == f"tremor spectrum: --band 4 12: expected 0 < LO < HI <= 10 Hz, half the 20 samples/s of {trajectory}\n"
+
+
 def test_detect_names_a_missing_image(session, capsys, tmp_path):
     folder, _ = session
     code, out, err = run(capsys, "detect", folder / "Color_Markers", "--kind", "tool", tmp_path / "missing.png")
