@@ -121,7 +121,8 @@ def test_study_figures(tmp_path):
         freq, _, total = _spectrum(row["peak_freq_hz"], row["band_rms_mm"])
         spectra.append({"session": row["session"], "condition": row["condition"], "freq_hz": freq, "amplitude_sum_mm": total})
     _png(plots.study_spectra_figure(tmp_path / "spectra.png", spectra, (4.0, 12.0)))
-    _png(plots.study_measures_figure(tmp_path / "measures.png", rows, comparisons, title="study"))
+    _png(plots.study_measures_figure(tmp_path / "measures.png", rows, comparisons, measures=study.MEASURES,
+                                    title="study"))
     line = plots._comparison_line(comparisons["band_rms_mm"])
     assert line.startswith("Wilcoxon") and f"p = {comparisons['band_rms_mm']['p_value']:.3g}" in line
     assert "manual 3, robot 2" in line

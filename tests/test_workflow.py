@@ -225,6 +225,30 @@ def test_touching_every_input_without_changing_it_plans_nothing(demo_run):
 
 
 @pytest.mark.slow
+def test_renaming_a_subject_reruns_only_the_summaries(demo_run):
+    # It used to rerun the session's whole chain, detection included: session.yaml was an input of every stage.
+    experiments = demo_run / "experiments"
+    source = _sessions(demo_run)[0]
+    shutil.copytree(experiments / "demo" / source, experiments / "S09_added")
+    try:
+        done = _run(demo_run, "-j2", *DEMO)
+        assert done.returncode == 0, _tail(done.stdout + done.stderr)
+        session_yaml = experiments / "S09_added" / "session.yaml"
+        meta = yaml.safe_load(session_yaml.read_text())
+        meta["subject"] = "S09_renamed"
+        session_yaml.write_text(yaml.safe_dump(meta))
+        dry, output, stats = _dry(demo_run, *DEMO)
+    finally:
+        shutil.rmtree(experiments / "S09_added")
+        shutil.rmtree(demo_run / "results" / "S09_added", ignore_errors=True)
+        # The study's outputs back to the demo's own sessions, for the tests that follow.
+        assert _run(demo_run, "-j2", *DEMO).returncode == 0
+    assert dry.returncode == 0, _tail(output)
+    assert stats["summary"] == 1, f"planned {dict(stats)}"
+    assert set(stats) <= {"summary"} | STUDY_RULES, f"planned {dict(stats)}"
+
+
+@pytest.mark.slow
 def test_a_new_spectrum_band_reruns_only_spectrum_and_what_follows(demo_run, tmp_path):
     config = _config_with(tmp_path, "spectrum", "band_hz", [5.0, 12.0])
     dry, output, stats = _dry(demo_run, "--configfile", str(config), *DEMO)

@@ -15,7 +15,7 @@ import numpy as np  # noqa: E402
 from scipy.sparse.csgraph import minimum_spanning_tree  # noqa: E402
 from scipy.spatial import distance_matrix  # noqa: E402
 
-from tremor import io, study  # noqa: E402
+from tremor import io  # noqa: E402
 from tremor.bundle import apply_per_frame  # noqa: E402
 from tremor.colour import ColourModel, probability_image  # noqa: E402
 from tremor.detection import detect_blobs  # noqa: E402
@@ -555,7 +555,7 @@ def study_measures_figure(
     rows: list[Mapping],
     comparisons: Mapping[str, Mapping],
     *,
-    measures: tuple[str, ...] = study.MEASURES,
+    measures: tuple[str, ...],
     title: str = "",
 ) -> Path:
     """Each tremor measure per condition, one point per session, subjects who did both joined.
@@ -569,7 +569,9 @@ def study_measures_figure(
     comparisons : mapping
         Measure to :func:`tremor.study.compare_conditions` result (comparison.json).
     measures : tuple of str
-        Summary fields to plot.
+        Summary fields to plot (the workflow's: ``tremor.study.MEASURES``;
+        not a default, so that the plots import no analysis module and a
+        change to one reruns no figure of another stage).
     title : str
         Figure title.
     """

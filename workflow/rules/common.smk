@@ -146,10 +146,11 @@ def calibration_images(wildcards):
 
     Files, not the folder: Snakemake checksums and caches files, and a folder
     as input would not see an image replaced in place. A simulated session's
-    files are made with its session.yaml, which stands for them."""
+    files are made with its truth file, which stands for them (not its
+    session.yaml: an edit of a key the stage does not read reruns nothing)."""
     folder = SESSIONS[wildcards.session]
     if wildcards.session in DEMO_SESSIONS:
-        return [str(folder / "session.yaml")]
+        return [str(folder.parent / f"{folder.name}.truth.h5")]
     try:
         left, right = tremor_io.calibration_folders(folder)
     except tremor_io.InputError:
@@ -161,8 +162,29 @@ def marker_annotations(wildcards):
     """Input function: every file under the session's Color_Markers folder (see calibration_images)."""
     folder = SESSIONS[wildcards.session] / "Color_Markers"
     if wildcards.session in DEMO_SESSIONS:
-        return [str(folder.parent / "session.yaml")]
+        return [str(folder.parent.parent / f"{folder.parent.name}.truth.h5")]
     return _files_below(folder) or [str(folder)]
+
+
+def session_keys(*keys):
+    """Param: the session.yaml keys a rule's script reads (study defaults merged in).
+
+    Rules whose scripts read session.yaml take these keys as a param instead
+    of the file as an input, so that they rerun when one of them changes and
+    not when another does (a subject renamed reran the whole chain). The
+    file itself is checked before any job runs. None for a simulated
+    session, whose session.yaml comes from the config with its videos."""
+
+    def read_keys(wildcards):
+        meta = SESSION_META.get(wildcards.session)
+        return None if meta is None else {key: meta.get(key) for key in keys}
+
+    return read_keys
+
+
+def session_dir(wildcards):
+    """Param: the session folder, for scripts that read its session.yaml (see session_keys)."""
+    return str(SESSIONS[wildcards.session])
 
 
 def session_board(wildcards):

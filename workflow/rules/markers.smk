@@ -82,11 +82,12 @@ rule points3d:
         code=code("background", "validate"),
         detections=result("detections.h5"),
         calibration=result("calibration.h5"),
-        session_yaml=session_file("session.yaml"),
         templates=background_templates,
     output:
         result("points3d.h5"),
     params:
+        read_keys=session_keys("background"),
+        session_dir=session_dir,
         session_defaults=config["session_defaults"],
         stereo=config["stereo"],
         background=config["background"],

@@ -24,12 +24,12 @@ rule trajectory:
         points3d=result("points3d.h5"),
         transforms=result("transforms.h5"),
         calibration=result("calibration.h5"),
-        session_yaml=session_file("session.yaml"),
         left_video=session_file("left_video.avi"),
         marker_annotations=marker_annotations,
     output:
         result("trajectory.h5"),
     params:
+        read_keys=session_keys("tool", "fps"),
         session_defaults=config["session_defaults"],
         trajectory=config["trajectory"],
         color_markers=color_markers_dir,

@@ -4,7 +4,6 @@
 rule validate_session:
     input:
         code=code("validate"),
-        session_yaml=session_file("session.yaml"),
         left_video=session_file("left_video.avi"),
         right_video=session_file("right_video.avi"),
         calibration_images=calibration_images,
@@ -12,6 +11,8 @@ rule validate_session:
     output:
         result("validation.json"),
     params:
+        read_keys=session_keys("fps", "checkerboard", "background", "tool"),
+        session_dir=session_dir,
         session_defaults=config["session_defaults"],
     log:
         log("validate_session"),

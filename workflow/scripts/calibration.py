@@ -7,8 +7,8 @@ io.log_to(snakemake.log[0])
 # one calibration day share one cache entry.
 first = Path(snakemake.input.calibration_images[0])
 board = snakemake.params.board
-if board is None:  # a simulated session: its session.yaml, made with its images, names the board
-    folder = first.parent
+if board is None:  # a simulated session: its truth file stands for its images; its session.yaml names the board
+    folder = first.parent / first.name.removesuffix(".truth.h5")
     board = validate.load_session(folder)["checkerboard"]
 else:
     folder = first.parent.parent

@@ -4,7 +4,7 @@ from tremor import background, io, validate
 from tremor.calibration import StereoRig
 
 io.log_to(snakemake.log[0])
-folder = Path(snakemake.input.session_yaml).parent
+folder = Path(snakemake.params.session_dir)
 meta = validate.load_session(folder, snakemake.params.session_defaults)
 rig = StereoRig.from_h5(snakemake.input.calibration)
 detections, _ = io.read_h5(snakemake.input.detections)

@@ -14,5 +14,5 @@ for path in snakemake.input.spectra:
                     "freq_hz": data["freq_hz"], "amplitude_sum_mm": data["amplitude_sum_mm"]})
 plots.study_spectra_figure(snakemake.output.spectra, spectra, attrs["band_hz"],
                            min_freq_hz=snakemake.params.figures["min_freq_hz"], title="Instrument spectra by condition")
-plots.study_measures_figure(snakemake.output.measures, rows, comparisons,
+plots.study_measures_figure(snakemake.output.measures, rows, comparisons, measures=study.MEASURES,
                             title="Tremor measures per condition (lines join a subject's sessions)")

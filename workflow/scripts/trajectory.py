@@ -5,7 +5,7 @@ from tremor.calibration import StereoRig
 
 io.log_to(snakemake.log[0])
 session = snakemake.wildcards.session
-meta = validate.load_session(Path(snakemake.input.session_yaml).parent, snakemake.params.session_defaults)
+meta = validate.load_session(Path(snakemake.input.left_video).parent, snakemake.params.session_defaults)
 fps = meta.get("fps") or io.video_info(snakemake.input.left_video)["fps"]
 rig = StereoRig.from_h5(snakemake.input.calibration)
 points, _ = io.read_h5(snakemake.input.points3d)
