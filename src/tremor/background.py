@@ -461,8 +461,8 @@ def template_reference_px(rig: StereoRig, detections: Mapping[str, Any], templat
     Raises
     ------
     io.InputError
-        When a template lands on fewer than three blobs, or fewer than
-        three of its markers pair.
+        When a template's markers land on blobs too few (see
+        :func:`place_template`), or fewer than three of them pair.
     """
     left, right = blobs(detections, "left", "background"), blobs(detections, "right", "background")
     n_frames = frame_count(detections)
