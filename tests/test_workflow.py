@@ -518,8 +518,8 @@ def test_demo_band_rms_above_the_floor_is_nearer_the_truth(demo_run):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
     "the tool markers' depth noise: measured +71 % and +170 % on this 90-frame demo (+93 % and +156 % on the "
-    "300-frame one: 0.0190 against 0.0099 mm, 0.0201 against 0.0079 mm), the error being 0.013-0.018 mm in z "
-    "and 0.0015-0.0022 mm across, against a robot's true band RMS of ~0.01 mm; the sessions' own noise floors say "
+    "300-frame one: 0.0190 against 0.0099 mm, 0.0201 against 0.0079 mm), the error being 0.013-0.019 mm in z "
+    "and 0.0015-0.0019 mm across, against a robot's true band RMS of ~0.01 mm; the sessions' own noise floors say "
     "so (0.016 and 0.021 mm here, 0.015 and 0.020 mm at 300 frames; test_motion_e2e: a motionless instrument "
     "reads 0.016 mm z); the band RMS less the floor, in power, reads -39 % and -46 % here, +22 % and -42 % at "
     "300 frames"))
