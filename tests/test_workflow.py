@@ -80,48 +80,37 @@ def test_config_error_names_the_key(tmp_path):
     assert "demo" in dry.stderr + dry.stdout
 
 
-def test_bad_session_yaml_stops_before_any_job(tmp_path):
+def _refused(tmp_path, name, session_yaml):
+    """The dry run's output for a study of one session folder ``name`` holding ``session.yaml``; it must fail."""
     work = _workflow_copy(tmp_path)
-    session = work / "experiments" / "broken"
+    session = work / "experiments" / name
     session.mkdir()
-    (session / "session.yaml").write_text("condition: manual\ncheckerboard: {inner_corners: [9, 6]}\nbogus: 1\n")
+    (session / "session.yaml").write_text(session_yaml)
     dry = _run(work, "-n", "--config", "demo=false")
     assert dry.returncode != 0
-    output = dry.stderr + dry.stdout
+    return dry.stderr + dry.stdout
+
+
+def test_bad_session_yaml_stops_before_any_job(tmp_path):
+    output = _refused(tmp_path, "broken", "condition: manual\ncheckerboard: {inner_corners: [9, 6]}\nbogus: 1\n")
     assert "session.yaml" in output and "bogus" in output and "square_mm" in output
 
 
-def test_a_session_named_like_the_study_outputs_is_refused(tmp_path, make_session):
-    work = _workflow_copy(tmp_path)
-    make_session(work / "experiments", name="study")
-    dry = _run(work, "-n", "--config", "demo=false")
-    output = dry.stderr + dry.stdout
-    assert dry.returncode != 0 and "'study' is where the workflow writes the study's own outputs" in output
+def test_a_session_named_like_the_study_outputs_is_refused(tmp_path):
+    output = _refused(tmp_path, "study", "condition: manual\n")
+    assert "'study' is where the workflow writes the study's own outputs" in output
 
 
 def test_a_brace_in_a_session_folder_name_is_named(tmp_path):
     # It used to stop with Snakemake's "Wildcards in input files cannot be determined from output files: '2'".
-    work = _workflow_copy(tmp_path)
-    session = work / "experiments" / "S01{2}"
-    session.mkdir()
-    (session / "session.yaml").write_text("condition: manual\n")
-    dry = _run(work, "-n", "--config", "demo=false")
-    assert dry.returncode != 0
-    output = dry.stderr + dry.stdout
+    output = _refused(tmp_path, "S01{2}", "condition: manual\n")
     assert "S01{2}" in output and "brace" in output and "WildcardError" not in output
 
 
 def test_a_frame_rate_below_the_band_stops_before_any_job(tmp_path):
     # At 20 fps the Nyquist limit (10 Hz) cuts the default 4-12 Hz band: it used to stop at the spectrum, videos done.
-    work = _workflow_copy(tmp_path)
-    session = work / "experiments" / "slow_camera"
-    session.mkdir()
-    (session / "session.yaml").write_text("condition: manual\nfps: 20\n"
-                                          "checkerboard: {inner_corners: [9, 6], square_mm: 2.0}\n"
-                                          "background: {marker_count: 15}\n")
-    dry = _run(work, "-n", "--config", "demo=false")
-    assert dry.returncode != 0
-    output = dry.stderr + dry.stdout
+    output = _refused(tmp_path, "slow_camera", "condition: manual\nfps: 20\n"
+                      "checkerboard: {inner_corners: [9, 6], square_mm: 2.0}\nbackground: {marker_count: 15}\n")
     assert "slow_camera" in output and "session.yaml: key 'fps' 20 fps" in output and "spectrum.band_hz" in output
 
 
