@@ -216,24 +216,25 @@ def test_touching_every_input_without_changing_it_plans_nothing(demo_run):
 @pytest.mark.slow
 def test_renaming_a_subject_reruns_only_the_summaries(demo_run):
     # It used to rerun the session's whole chain, detection included: session.yaml was an input of every stage.
-    experiments = demo_run / "experiments"
+    # A user session with its results: a demo session and its results copied, times kept.
+    experiments, results = demo_run / "experiments", demo_run / "results"
     source = _sessions(demo_run)[0]
     shutil.copytree(experiments / "demo" / source, experiments / "S09_added")
+    shutil.copytree(results / source, results / "S09_added", symlinks=True)
+    shutil.copytree(results / "logs" / source, results / "logs" / "S09_added")
     try:
-        done = _run(demo_run, "-j2", *DEMO)
-        assert done.returncode == 0, _tail(done.stdout + done.stderr)
         session_yaml = experiments / "S09_added" / "session.yaml"
         meta = yaml.safe_load(session_yaml.read_text())
         meta["subject"] = "S09_renamed"
         session_yaml.write_text(yaml.safe_dump(meta))
         dry, output, stats = _dry(demo_run, *DEMO)
     finally:
-        shutil.rmtree(experiments / "S09_added")
-        shutil.rmtree(demo_run / "results" / "S09_added", ignore_errors=True)
-        # The study's outputs back to the demo's own sessions, for the tests that follow.
-        assert _run(demo_run, "-j2", *DEMO).returncode == 0
+        for folder in (experiments / "S09_added", results / "S09_added", results / "logs" / "S09_added"):
+            shutil.rmtree(folder)
     assert dry.returncode == 0, _tail(output)
-    assert stats["summary"] == 1, f"planned {dict(stats)}"
+    planned = {(job.rule, job.session) for job in _planned(output)}
+    assert ("summary", "S09_added") in planned, f"planned {dict(stats)}"
+    assert {rule for rule, session in planned if session is not None} == {"summary"}, f"planned {sorted(planned)}"
     assert set(stats) <= {"summary"} | STUDY_RULES, f"planned {dict(stats)}"
 
 
