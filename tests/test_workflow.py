@@ -419,9 +419,14 @@ def _h5_results(work: Path) -> dict[str, Path]:
 @pytest.mark.slow
 def test_a_run_killed_in_the_per_frame_stage_resumes_to_bit_identical_results(demo_run, tmp_path):
     # Smaller chunks than the reference run's single one: the resumed, chunked run must agree bit for bit with an
-    # independent unchunked run (determinism, and chunking that changes nothing).
+    # independent unchunked run (determinism, and chunking that changes nothing). The demo's first session only
+    # (CI time).
     work = _workflow_copy(tmp_path)
-    args = ["-j2", "--config", "demo_frames=90", "chunk_frames=30"]
+    first = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["demo_sessions"][:1]
+    subset = work / "demo_subset.yaml"
+    subset.write_text(yaml.safe_dump({"demo_sessions": first}))
+    session = first[0]["session"]
+    args = ["-j2", "--configfile", str(subset), "--config", "demo_frames=90", "chunk_frames=30"]
     env = {**os.environ, "SNAKEMAKE_OUTPUT_CACHE": str(work / "output_cache")}
     run = subprocess.Popen([*SNAKEMAKE, *args], cwd=work, env=env, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL, start_new_session=True)
@@ -434,12 +439,14 @@ def test_a_run_killed_in_the_per_frame_stage_resumes_to_bit_identical_results(de
         os.killpg(run.pid, signal.SIGKILL)
         run.wait()
     assert run.returncode == -signal.SIGKILL, "the run ended before the per-frame stage: nothing was killed"
-    assert not all((work / "results" / s / "detections.h5").exists() for s in _sessions(demo_run))
+    assert not (work / "results" / session / "detections.h5").exists()
     for path in _h5_results(work).values():
         _datasets(path)  # every HDF5 file a later job could read opens whole
     resumed = _run(work, *args)
     assert resumed.returncode == 0, _tail(resumed.stdout + resumed.stderr)
-    expected, got = _h5_results(demo_run), _h5_results(work)
+    expected = {name: path for name, path in _h5_results(demo_run).items() if name.startswith(f"results/{session}/")}
+    got = _h5_results(work)
+    assert expected
     assert sorted(got) == sorted(expected)
     differing = [name for name in expected if _datasets(expected[name]) != _datasets(got[name])]
     assert not differing, f"datasets differ from the uninterrupted run in {differing}"
