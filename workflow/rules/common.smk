@@ -124,6 +124,12 @@ def session_dir(wildcards):
     return SESSIONS[wildcards.session]
 
 
+def _truth_path(session):
+    """The simulator's truth file beside a session folder (CONTRACT: never inside it)."""
+    folder = SESSIONS[session]
+    return folder.parent / f"{folder.name}.truth.h5"
+
+
 def session_file(relative):
     """Input function: a file inside the session's folder."""
     return lambda wildcards: SESSIONS[wildcards.session] / relative
@@ -150,7 +156,7 @@ def calibration_images(wildcards):
     session.yaml: an edit of a key the stage does not read reruns nothing)."""
     folder = SESSIONS[wildcards.session]
     if wildcards.session in DEMO_SESSIONS:
-        return [str(folder.parent / f"{folder.name}.truth.h5")]
+        return [str(_truth_path(wildcards.session))]
     try:
         left, right = tremor_io.calibration_folders(folder)
     except tremor_io.InputError:
@@ -162,7 +168,7 @@ def marker_annotations(wildcards):
     """Input function: every file under the session's Color_Markers folder (see calibration_images)."""
     folder = SESSIONS[wildcards.session] / "Color_Markers"
     if wildcards.session in DEMO_SESSIONS:
-        return [str(folder.parent.parent / f"{folder.parent.name}.truth.h5")]
+        return [str(_truth_path(wildcards.session))]
     return _files_below(folder) or [str(folder)]
 
 
@@ -269,8 +275,7 @@ def study_targets():
 
 def truth_file(wildcards):
     """The simulator's truth beside a session folder, when there is one."""
-    folder = SESSIONS[wildcards.session]
-    truth = folder.parent / f"{folder.name}.truth.h5"
+    truth = _truth_path(wildcards.session)
     return [str(truth)] if wildcards.session in DEMO_SESSIONS or truth.exists() else []
 
 
