@@ -384,8 +384,8 @@ def test_the_lab_template_places_the_markers_the_forceps_hides():
     """The lab's left template on each annotated image's background blobs: where the forceps hides markers, they are
     placed where the image with all 15 in view shows them (the microscope did not move between these frames)."""
     models = colour.fit_marker_models(LAB.parent)
-    template = background.template_markers(io.read_image(LAB / "template_left.png"))
-    assert len(template) == 15
+    (template, right), files = background.session_template_markers(LAB.parents[1])
+    assert len(template) == len(right) == 15 and files == "template_left.png, template_right.png"
 
     def placed_on(path):
         blobs = detection.detect_blobs(models["background"], io.read_image(path))

@@ -20,7 +20,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 from sklearn.cluster import DBSCAN
 
-from tremor import io, rigid, stereo
+from tremor import io, rigid, stereo, validate
 from tremor.calibration import StereoRig
 
 _FAR = 1e9
@@ -352,6 +352,19 @@ def template_markers(image: np.ndarray, *, min_area_fraction: float = 0.2) -> np
     centre = np.column_stack([np.bincount(label, weight * xx, minlength=count)[keep],
                               np.bincount(label, weight * yy, minlength=count)[keep]])
     return centre / total[:, None]
+
+
+def session_template_markers(session_dir: str | os.PathLike) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
+    """The marker centres of a session's optional template images, left and right, and the files' names.
+
+    Returns ``(None, "")`` when the session has none (see
+    :func:`tremor.validate.background_templates`).
+    """
+    paths = validate.background_templates(session_dir)
+    if paths is None:
+        return None, ""
+    left, right = (template_markers(io.read_image(path)) for path in paths)
+    return (left, right), ", ".join(sorted({path.name for path in paths}))
 
 
 def place_template(template_px: np.ndarray, blob_px: np.ndarray, *, tol_fraction: float = 0.25,
