@@ -289,14 +289,14 @@ def _check_calibration(session_dir: Path, video_size: tuple[int, int] | None = N
         if alone:
             problems.append(f"{_rel(folder, session_dir)}: {_names(alone)} without a partner of the same number "
                             f"in {_rel(other, session_dir)}")
-    pairs, readable = 0, []
+    readable = []
     for n in sorted(left.keys() & right.keys()):
         # The reduced decode proves a file is an image at a fraction of the full decode's cost.
         unreadable = [p for p in (left[n], right[n]) if cv2.imread(str(p), cv2.IMREAD_REDUCED_GRAYSCALE_8) is None]
         problems.extend(f"{_rel(p, session_dir)}: cannot read this file as an image" for p in unreadable)
-        pairs += not unreadable
         if not unreadable:
             readable.append(n)
+    pairs = len(readable)
     if readable and video_size is not None:
         # The camera matrices hold for the image size they were fitted at; a calibration at another size
         # used to stop at the background markers, blaming background.marker_count.
