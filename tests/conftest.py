@@ -185,3 +185,9 @@ def build_session(
 def make_session():
     """The factory :func:`build_session`: ``make_session(tmp_path, **changes) -> Path``."""
     return build_session
+
+
+def pytest_collection_modifyitems(items):
+    # The end-to-end files first: with two workers each takes one of the two longest
+    # (the SLURM run, mostly waiting, and the demo study) while the rest fill in beside.
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

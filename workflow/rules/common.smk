@@ -8,7 +8,6 @@ from pathlib import Path
 
 from snakemake.utils import validate
 
-from tremor import detection as tremor_detection
 from tremor import io as tremor_io
 from tremor import spectrum as tremor_spectrum
 from tremor import validate as session_check
@@ -216,6 +215,10 @@ def session_frames(session):
 
 
 def _chunks(session):
+    # Imported here, not above: detection pulls in scikit-learn and scipy.stats,
+    # a second of the workflow's parse, which a cluster job repeats twice over.
+    from tremor import detection as tremor_detection
+
     return tremor_detection.chunk_ranges(session_frames(session), config["chunk_frames"])
 
 
@@ -282,6 +285,7 @@ def truth_file(wildcards):
 PACKAGE = Path(workflow.basedir) / "src" / "tremor"
 
 
+@functools.cache
 def _imported_modules(name):
     tree = ast.parse((PACKAGE / f"{name}.py").read_text())
     found = set()
@@ -294,7 +298,7 @@ def _imported_modules(name):
                 found.add(parts[1])
             else:
                 found.update(alias.name for alias in node.names if (PACKAGE / f"{alias.name}.py").exists())
-    return found
+    return frozenset(found)
 
 
 def code(*modules):
