@@ -184,7 +184,8 @@ def test_a_band_above_the_nyquist_limit_names_the_option(capsys, tmp_path):
     trajectory.write_text("x,y,z\n" + "".join(f"{np.sin(i)},0,0\n" for i in range(200)))
     code, out, err = run(capsys, "spectrum", trajectory, "--fps", 20, "--band", 4, 12)
     assert code == 1 and out == ""
-    assert err == f"tremor spectrum: --band 4 12: expected 0 < LO < HI <= 10 Hz, half the 20 samples/s of {trajectory}\n"
+    assert err == (f"tremor spectrum: {trajectory}: 20 fps puts the Nyquist limit at 10 Hz, below the upper edge of "
+                   "the tremor band --band 4-12 Hz (expected a band inside 0-10 Hz at this rate)\n")
 
 
 def test_detect_names_a_missing_image(session, capsys, tmp_path):

@@ -153,6 +153,7 @@ def test_band_problem_names_the_rate_the_limit_and_the_setting():
     assert band_problem(30.0, (4, 12), fps_source="left_video.avi: frame rate") == ""
     message = band_problem(20.0, (4, 12), fps_source="left_video.avi: frame rate")
     assert "left_video.avi: frame rate 20 fps" in message and "10 Hz" in message and "spectrum.band_hz" in message
+    assert band_problem(30.0, (12, 4), fps_source="x") == "spectrum.band_hz 12-4 Hz: expected a band 0 < low < high"
 
 
 def test_too_short_segments_are_insufficient_not_an_error():

@@ -142,9 +142,9 @@ def cmd_spectrum(args: argparse.Namespace) -> int:
     if not fps:
         raise io.InputError(f"{args.trajectory}: no frame rate stored in the file; give --fps HZ")
     band_hz = tuple(args.band or spectrum.DEFAULT_BAND_HZ)
-    if not 0 < band_hz[0] < band_hz[1] <= fps / 2:
-        raise io.InputError(f"--band {band_hz[0]:g} {band_hz[1]:g}: expected 0 < LO < HI <= {fps / 2:g} Hz, half the "
-                            f"{fps:g} samples/s of {args.trajectory}")
+    problem = spectrum.band_problem(fps, band_hz, fps_source=f"{args.trajectory}:", band_source="--band")
+    if problem:
+        raise io.InputError(problem)
     result = spectrum.tremor_spectrum(xyz, fps, band_hz=band_hz)
     payload = {
         "peak_freq_hz": result.peak_freq_hz,

@@ -318,25 +318,26 @@ def _welch(segments: list[np.ndarray], fps: float, nperseg: int) -> tuple[np.nda
 def band_problem(fps: float, band_hz, *, fps_source: str, band_source: str = "spectrum.band_hz") -> str:
     """Why a tremor band cannot be analysed at a frame rate ('' when it can).
 
-    Checked before a study runs, so that a session whose Nyquist limit
-    (fps / 2) lies below the band stops the workflow before its videos are
-    processed rather than at its spectrum.
+    The band must lie inside (0, fps / 2]. The workflow checks it before a
+    study runs, so that a session whose Nyquist limit lies below the band
+    stops before its videos are processed rather than at its spectrum.
 
     Parameters
     ----------
     fps : float
-        Frame rate, Hz.
+        Frame rate, Hz (a rate that is not positive is its own problem: '').
     band_hz : (2,) sequence
         Tremor band, Hz.
     fps_source, band_source : str
         Where the frame rate and the band were set, as the message names them.
     """
-    band = [float(edge) for edge in band_hz]
-    if not fps > 0 or band[1] <= fps / 2:
+    low, high = (float(edge) for edge in band_hz)
+    if not fps > 0 or 0 < low < high <= fps / 2:
         return ""
+    if not 0 < low < high:
+        return f"{band_source} {low:g}-{high:g} Hz: expected a band 0 < low < high"
     return (f"{fps_source} {fps:g} fps puts the Nyquist limit at {fps / 2:g} Hz, below the upper edge of the tremor "
-            f"band {band_source} {band} Hz (expected a band inside 0-{fps / 2:g} Hz at this rate: set {band_source} "
-            "in the study config for every session, or fps in session.yaml if the video's rate is wrong)")
+            f"band {band_source} {low:g}-{high:g} Hz (expected a band inside 0-{fps / 2:g} Hz at this rate)")
 
 
 def tremor_peak(
@@ -450,12 +451,10 @@ def tremor_spectrum(
         raise io.InputError(f"trajectory has shape {xyz.shape}, expected (n, 3)")
     if not fps > 0:
         raise io.InputError(f"fps must be positive, got {fps}")
-    nyquist = fps / 2
+    problem = band_problem(fps, band_hz, fps_source="the sampling rate", band_source="band_hz")
+    if problem:
+        raise io.InputError(problem)
     low, high = (float(edge) for edge in band_hz)
-    if not 0 < low < high <= nyquist:
-        raise io.InputError(
-            f"band_hz {[low, high]} must satisfy 0 < low < high <= fps/2 = {nyquist:g} Hz"
-        )
     valid = np.isfinite(xyz).all(axis=1)
     min_length = int(math.ceil(min_cycles * fps / low))
     segments = [
@@ -497,7 +496,7 @@ def tremor_spectrum(
     lowpass_sos = signal.butter(filter_order, cutoff, "lowpass", fs=fps, output="sos")
     band_sos = (
         signal.butter(filter_order, low, "highpass", fs=fps, output="sos")
-        if high >= nyquist
+        if high >= fps / 2
         else signal.butter(filter_order, [low, high], "bandpass", fs=fps, output="sos")
     )
     # Padding by a few periods of the slowest filter keeps its start-up transient off the data.

@@ -100,7 +100,11 @@ def _band_problems(folder, meta):
         except tremor_io.InputError:
             return []  # the validation job reports it by name
     problem = tremor_spectrum.band_problem(fps, config["spectrum"]["band_hz"], fps_source=source)
-    return [session_check.format_problems(folder, [problem])] if problem else []
+    if not problem:
+        return []
+    advice = ("; set spectrum.band_hz in the study config for every session, or fps in session.yaml if the "
+              "video's rate is wrong")
+    return [session_check.format_problems(folder, [problem + advice])]
 
 
 # session.yaml is checked before any job runs; simulated sessions do not
