@@ -363,8 +363,9 @@ def session_template_markers(session_dir: str | os.PathLike) -> tuple[tuple[np.n
     paths = validate.background_templates(session_dir)
     if paths is None:
         return None, ""
-    left, right = (template_markers(io.read_image(path)) for path in paths)
-    return (left, right), ", ".join(sorted({path.name for path in paths}))
+    # One template.png stands for both cameras: read once.
+    markers = {path: template_markers(io.read_image(path)) for path in set(paths)}
+    return (markers[paths[0]], markers[paths[1]]), ", ".join(sorted({path.name for path in paths}))
 
 
 def place_template(template_px: np.ndarray, blob_px: np.ndarray, *, tol_fraction: float = 0.25,
