@@ -123,10 +123,6 @@ if _problems:
     raise WorkflowError("\n".join(_problems))
 
 
-def session_dir(wildcards):
-    return SESSIONS[wildcards.session]
-
-
 def _truth_path(session):
     """The simulator's truth file beside a session folder (CONTRACT: never inside it)."""
     folder = SESSIONS[session]
