@@ -307,7 +307,7 @@ def test_template_from_frames_that_each_miss_markers():
     # The markers' count is still checked against what the frames agree on, both ways.
     with pytest.raises(io.InputError, match=r"18 background markers expected.* only 15 rigidly consistent") as raised:
         background.build_template(occluded["rig"], occluded["detections"], 18)
-    # Template images are optional and the workflow never reads them: no advice to provide them.
+    # Template images only start the layout; the markers the video shows stay what they are: no advice to provide them.
     assert "template_left.png" not in str(raised.value)
     with pytest.raises(io.InputError, match=r"14 background markers expected.* 15 rigidly consistent"):
         background.build_template(occluded["rig"], occluded["detections"], 14)
