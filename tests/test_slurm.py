@@ -17,7 +17,7 @@ import pytest
 import yaml
 
 from slurm_cluster import ClusterUnavailable, LocalCluster, missing_requirement
-from test_workflow import REPO, SNAKEMAKE, _workflow_copy
+from test_workflow import REPO, SNAKEMAKE, _first_demo_session, _workflow_copy
 
 pytestmark = pytest.mark.slow
 
@@ -50,10 +50,8 @@ def cluster(tmp_path_factory):
 def demo_subset(tmp_path_factory):
     """A scratch repository and a config file restricting the demo to its first session (CI time)."""
     work = _workflow_copy(tmp_path_factory.mktemp("slurm_workflow"))
-    sessions = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["demo_sessions"][:1]
-    configfile = work / "demo_subset.yaml"
-    configfile.write_text(yaml.safe_dump({"demo_sessions": sessions}))
-    return work, configfile, [entry["session"] for entry in sessions]
+    configfile, session = _first_demo_session(work)
+    return work, configfile, [session]
 
 
 @pytest.fixture(scope="module")

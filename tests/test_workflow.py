@@ -34,6 +34,14 @@ def _workflow_copy(tmp_path: Path) -> Path:
     return work
 
 
+def _first_demo_session(work: Path) -> tuple[Path, str]:
+    """A config file in ``work`` restricting the demo to its first session (CI time), and that session's name."""
+    first = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["demo_sessions"][:1]
+    configfile = work / "demo_subset.yaml"
+    configfile.write_text(yaml.safe_dump({"demo_sessions": first}))
+    return configfile, first[0]["session"]
+
+
 def _run(work: Path, *args: str, cache: Path | None = None) -> subprocess.CompletedProcess:
     # A cache of the test's own, so that no test reads or fills the user's.
     env = {**os.environ, "SNAKEMAKE_OUTPUT_CACHE": str(cache or work / "output_cache")}
@@ -422,10 +430,7 @@ def test_a_run_killed_in_the_per_frame_stage_resumes_to_bit_identical_results(de
     # independent unchunked run (determinism, and chunking that changes nothing). The demo's first session only
     # (CI time).
     work = _workflow_copy(tmp_path)
-    first = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["demo_sessions"][:1]
-    subset = work / "demo_subset.yaml"
-    subset.write_text(yaml.safe_dump({"demo_sessions": first}))
-    session = first[0]["session"]
+    subset, session = _first_demo_session(work)
     args = ["-j2", "--configfile", str(subset), "--config", "demo_frames=90", "chunk_frames=30"]
     env = {**os.environ, "SNAKEMAKE_OUTPUT_CACHE": str(work / "output_cache")}
     run = subprocess.Popen([*SNAKEMAKE, *args], cwd=work, env=env, stdout=subprocess.DEVNULL,
