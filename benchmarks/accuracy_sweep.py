@@ -1,6 +1,8 @@
 """Accuracy against truth over many simulator seeds: what a pipeline tuned on a few sessions gets wrong.
 
-Run: ``/work/venv/bin/python benchmarks/accuracy_sweep.py --seeds 7-12 [--frames 90] [--jobs 2] [--out DIR]``
+Run: ``/work/venv/bin/python benchmarks/accuracy_sweep.py --seeds 7-12 [--frames 90] [--exposure 0.5] [--jobs 2]
+[--out DIR]`` (``--exposure``: the cameras' shutter open for that fraction of each frame interval, so that moving
+dots smear; 0, the default, renders them sharp)
 
 The tests and the demo use a handful of seeds. This renders a session per
 seed, condition (manual, robot) and scene variant (``plain``; ``second``: a
@@ -18,7 +20,8 @@ track), and prints one row per session against its truth:
 - ``tracked``: fraction of the frames with >= 2 instrument markers at least
   half visible in both cameras that are tracked (issue 6 asks >= 0.95);
 - ``rmse_mm``: trajectory against the true centroid after one rigid alignment;
-- ``band_x/y/z``: 4-12 Hz band RMS measured / true, mm.
+- ``band_x/y/z``: 4-12 Hz band RMS measured (the cameras' exposure divided
+  out, as the workflow's spectrum does) / true, mm.
 
 A session that stops with an error is a row too. Nothing here is timed.
 """
@@ -36,16 +39,17 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 from scipy import signal  # noqa: E402
 
-from tremor import background, bundle, colour, detection, io, rigid, simulate, tool  # noqa: E402
+from tremor import background, bundle, colour, detection, io, rigid, simulate, spectrum, tool, validate  # noqa: E402
 from tremor.calibration import StereoRig  # noqa: E402
 
 VARIANTS = {"plain": {}, "second": {"second_instrument": True}, "static": {"static_tool": True}}
 
 
-def band_rms(xyz: np.ndarray, tracked: np.ndarray, fps: float, band_hz=(4.0, 12.0)) -> np.ndarray:
+def band_rms(xyz: np.ndarray, tracked: np.ndarray, fps: float, band_hz=(4.0, 12.0), exposure_s=0.0) -> np.ndarray:
     """Per-axis RMS of the band over the tracked frames, (3,) mm (untracked frames held at the mean)."""
     sos = signal.butter(4, np.asarray(band_hz) / (fps / 2), "band", output="sos")
     filled = np.where(tracked[:, None], xyz - np.nanmean(xyz[tracked], 0), 0.0)
+    filled = spectrum.undo_exposure(filled, fps, exposure_s)
     return np.sqrt(np.mean(signal.sosfiltfilt(sos, filled, axis=0)[tracked] ** 2, axis=0))
 
 
@@ -63,14 +67,14 @@ def model_error(model: np.ndarray, marker_index: np.ndarray, points: dict, truth
     return float(np.linalg.norm(aligned - body, axis=1).max())
 
 
-def run_session(job: tuple[int, str, str, int, str]) -> dict:
+def run_session(job: tuple[int, str, str, int, float, str]) -> dict:
     """One rendered session through the chain, scored against its truth."""
-    seed, condition, variant, n_frames, out = job
+    seed, condition, variant, n_frames, exposure, out = job
     row = {"session": f"{condition}{seed}_{variant}"}
     try:
         session_dir, truth_path = simulate.simulate_session(Path(out) / row["session"], "s", seed=seed,
                                                             condition=condition, n_frames=n_frames,
-                                                            **VARIANTS[variant])
+                                                            exposure=exposure, **VARIANTS[variant])
         truth, truth_attrs = io.read_h5(truth_path)
         fps = float(truth_attrs["fps"])
         rig = StereoRig.from_h5(truth_path)
@@ -105,7 +109,9 @@ def run_session(job: tuple[int, str, str, int, str]) -> dict:
         xyz, true = path["xyz"][tracked], truth["tool_centroid"][tracked]
         aligned = rigid.apply(rigid.fit_rigid(xyz, true), xyz)
         row["rmse_mm"] = float(np.sqrt(np.mean(np.sum((aligned - true) ** 2, axis=1))))
-        measured, expected = band_rms(path["xyz"], tracked, fps), band_rms(truth["tool_centroid"], tracked, fps)
+        exposure_s = validate.load_session(session_dir).get("exposure_ms", 0.0) / 1000.0
+        measured = band_rms(path["xyz"], tracked, fps, exposure_s=exposure_s)
+        expected = band_rms(truth["tool_centroid"], tracked, fps)
         for axis, m, t in zip("xyz", measured, expected):
             row[f"band_{axis}"] = f"{m:.4f}/{t:.4f}"
     return row
@@ -125,6 +131,7 @@ def main() -> None:
     parser.add_argument("--conditions", nargs="+", default=["manual", "robot"])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--frames", type=int, default=90)
+    parser.add_argument("--exposure", type=float, default=0.0, help="fraction of the frame interval the shutter is open")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, help="keep the rendered sessions here (default: a temporary folder)")
     args = parser.parse_args()
@@ -132,7 +139,7 @@ def main() -> None:
                "error"]
     with tempfile.TemporaryDirectory() as scratch:
         out = str(args.out or scratch)
-        jobs = [(s, c, v, args.frames, out) for s in args.seeds for c in args.conditions for v in args.variants]
+        jobs = [(s, c, v, args.frames, args.exposure, out) for s in args.seeds for c in args.conditions for v in args.variants]
         print("\t".join(columns), flush=True)
         with ProcessPoolExecutor(args.jobs) as pool:
             for row in pool.map(run_session, jobs):

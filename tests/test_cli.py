@@ -29,6 +29,13 @@ def test_simulate_writes_the_truth_beside_the_folder(session):
     assert meta["condition"] == "manual" and meta["checkerboard"]["inner_corners"] == [9, 6]
 
 
+def test_simulate_with_an_exposure_says_it_in_the_session_yaml(capsys, tmp_path):
+    code, _, _ = run(capsys, "simulate", tmp_path, "--session", "S10", "--frames", "4", "--exposure", "0.5")
+    assert code == 0 and io.load_yaml(tmp_path / "S10" / "session.yaml")["exposure_ms"] == pytest.approx(1000 / 60)
+    code, _, err = run(capsys, "simulate", tmp_path, "--session", "S11", "--frames", "4", "--exposure", "1.5")
+    assert code == 1 and "exposure is the fraction of the frame interval" in err and "1.5" in err
+
+
 def test_simulate_will_not_render_over_a_session(session, capsys):
     folder, _ = session
     before = {p: p.stat().st_mtime_ns for p in folder.rglob("*")}
@@ -142,6 +149,26 @@ def test_spectrum_of_a_trajectory_with_its_covariance_gives_the_noise_floor(caps
     assert band > 1.1 * 0.02 / np.sqrt(2)
     code, out, _ = run(capsys, "spectrum", path)
     assert "noise floor" in out and "less the floor" in out
+
+
+def test_spectrum_divides_out_the_exposure_the_trajectory_records(capsys, tmp_path):
+    t = np.arange(300) / 30.0
+    # An 11 Hz motion of 0.1 mm filmed at a 1/30 s exposure reads sinc(11 / 30) of it, 0.79.
+    xyz = np.column_stack([0.1 * np.sinc(11 / 30) * np.sin(2 * np.pi * 11 * t), np.zeros(300), np.zeros(300)])
+    path = io.write_h5(tmp_path / "trajectory.h5", {"xyz": xyz}, session="s", params={},
+                       attrs={"fps": 30.0, "exposure_ms": 1000 / 30})
+    readings = {}
+    for name, extra in (("recorded", []), ("none", ["--exposure-ms", "0"])):
+        code, out, _ = run(capsys, "spectrum", path, "--json", *extra)
+        assert code == 0
+        readings[name] = json.loads(out)
+    assert readings["recorded"]["peak_amplitude_mm"] == pytest.approx(0.1, rel=0.02)
+    assert readings["recorded"]["exposure_ms"] == pytest.approx(1000 / 30)
+    assert readings["none"]["peak_amplitude_mm"] == pytest.approx(0.1 * np.sinc(11 / 30), rel=0.02)
+    code, out, _ = run(capsys, "spectrum", path)
+    assert "exposure 33.3333 ms divided out" in out
+    code, _, err = run(capsys, "spectrum", path, "--exposure-ms", "50")
+    assert code == 1 and "exposure 50 ms" in err and "frame interval" in err
 
 
 def test_json_output_is_json_where_a_value_is_missing(capsys, tmp_path):

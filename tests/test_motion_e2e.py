@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from tremor import background, bundle, io, rigid, tool
+from tremor import background, bundle, io, rigid, spectrum, tool
 from tremor.calibration import StereoRig
 
 simulate = pytest.importorskip("tremor.simulate")
@@ -22,6 +22,7 @@ N_FRAMES = 90
 N_STATIC = 120
 SEED = 1
 FPS = 30.0
+EXPOSURE = 0.5  # of the frame interval: 1/60 s at 30 fps
 
 # What limits the instrument today (measured on this session, poses and model fitted on the pixels, each marker
 # weighed by its own scatter): the truth centroid is that of all 5 markers but one is never detected (turned away), so
@@ -95,6 +96,16 @@ def static_session(tmp_path_factory):
     return {"truth": truth, "model": model, "path": tool.trajectory(track, T, FPS),
             "raw": tool.trajectory(track, np.tile(np.eye(4), (N_STATIC, 1, 1)), FPS),
             "true_T": tool.trajectory(true_track, truth["T_to_first"], FPS)}
+
+
+@pytest.fixture(scope="module")
+def blurred_session(tmp_path_factory):
+    """The instrument filmed at a 1/60 s exposure: its moving dots smear (3-7 px per frame at its fastest)."""
+    truth, rig, points, motion, annotated = _rendered(tmp_path_factory.mktemp("blurred"), "blurred", N_FRAMES,
+                                                      exposure=EXPOSURE)
+    T = motion["T_to_first"]
+    model, track = _run_tool(rig, points, N_FRAMES, truth["tool_markers_body"].shape[0], T, annotated)
+    return {"truth": truth, "model": model, "path": tool.trajectory(track, T, FPS)}
 
 
 @pytest.fixture(scope="module")
@@ -212,6 +223,21 @@ def test_tremor_band_is_recovered(session):
     true = np.linalg.norm(_band_rms(truth["tool_centroid"], tracked))
     print(f"\n4-12 Hz band RMS: measured {measured:.4f} mm, truth {true:.4f} mm")
     assert abs(measured - true) <= 0.1 * true
+
+
+def test_a_blurred_instrument_is_tracked_and_its_tremor_read_with_the_exposure_divided_out(blurred_session):
+    truth, path = blurred_session["truth"], blurred_session["path"]
+    tracked = path["tracked"]
+    needed = _two_markers_visible(truth)
+    true = spectrum.tremor_spectrum(truth["tool_centroid"], FPS).band_rms_mm
+    seen, corrected = (spectrum.tremor_spectrum(path["xyz"], FPS, exposure_s=e).band_rms_mm
+                       for e in (0.0, EXPOSURE / FPS))
+    print(f"\nexposure 1/60 s: tracked {tracked[needed].mean():.3f} of {needed.sum()} frames with >= 2 markers "
+          f"visible, model of {len(blurred_session['model'])} markers; band RMS {corrected:.4f} mm with the "
+          f"exposure divided out, {seen:.4f} without, true {true:.4f}")
+    assert tracked[needed].mean() >= 0.95
+    assert abs(corrected - true) <= 0.1 * true
+    assert corrected > seen
 
 
 def test_no_point_of_the_second_instrument_is_matched(session):

@@ -249,6 +249,85 @@ def test_static_tool_and_known_moves():
             assert (px > 10).all() and (px < [630, 470]).all(), (frame, side)
 
 
+# ----------------------------------------------------------------------------- motion blur
+
+
+def _green_blobs(image: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Greenness (how far green exceeds red and blue) of a noise-free render, and its blobs' labels."""
+    b, g, r = (image[..., c].astype(float) for c in range(3))
+    green = np.clip(g - np.maximum(b, r) - 3, 0, None)
+    _, labels = cv2.connectedComponents((green > 0).astype(np.uint8))
+    return green, labels
+
+
+def _spread(weights: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, float]:
+    """Weighted centroid (x, y) and RMS extent along ``direction`` of a blob's weights."""
+    yy, xx = np.nonzero(weights)
+    w = weights[yy, xx]
+    centre = np.array([(xx * w).sum(), (yy * w).sum()]) / w.sum()
+    along = (np.column_stack([xx, yy]) - centre) @ direction
+    return centre, float(np.sqrt((w * along ** 2).sum() / w.sum()))
+
+
+def test_motion_blur_smears_a_moving_dot_along_its_path_about_its_true_centre():
+    sharp_scene, blurred_scene = (simulate.scene_for("manual", SEED, n_frames=N_FRAMES, noise_sigma=0.0, flicker=0.0,
+                                                     exposure=exposure) for exposure in (0.0, 1.0))
+    sharp, blurred = simulate.Renderer(sharp_scene), simulate.Renderer(blurred_scene)
+    residuals, truth_moved = [], []
+    for frame in range(1, N_FRAMES - 1, 2):
+        before, after = (sharp.render(f, "left") for f in (frame - 1, frame + 1))
+        result = {name: r.render(frame, "left") for name, r in (("sharp", sharp), ("blurred", blurred))}
+        motion = (after["tool_blob"][0] - before["tool_blob"][0]) / 2
+        fast = np.flatnonzero((np.linalg.norm(motion, axis=1) > 3) & (result["sharp"]["tool_visible"][0] > 0.9)
+                              & (result["sharp"]["tool_facing"][0] > 0.7))
+        instrument, (Rcw, tcw) = sharp.instruments[0], sharp.pose(frame, "left")
+        paths = np.array([sharp.rig.project((instrument.body @ rotation.T + tip) @ Rcw.T + tcw, "left")
+                          for rotation, tip in (instrument.pose_at(frame, o) for o in np.linspace(-0.5, 0.5, 33))])
+        for k in fast:
+            centre = result["sharp"]["tool_blob"][0][k]
+            direction = motion[k] / np.linalg.norm(motion[k])
+            spreads, centres = [], []
+            for name in ("sharp", "blurred"):
+                green, labels = _green_blobs(result[name]["image"])
+                label = labels[int(round(centre[1])), int(round(centre[0]))]
+                assert label > 0, (frame, k, name)
+                c, spread = _spread(np.where(labels == label, green, 0), direction)
+                spreads.append(spread)
+                centres.append(c)
+            # A whole frame's exposure: the dot's path over one frame, +-|motion|/2, adds |motion|^2 / 12 in square.
+            expected = math.sqrt(spreads[0] ** 2 + np.linalg.norm(motion[k]) ** 2 / 12)
+            assert abs(spreads[1] - expected) < 0.25 * np.linalg.norm(motion[k]) / math.sqrt(12), (frame, k, spreads)
+            # On its curved (tremor) path the dot's mean position over the exposure is not its middle one; the truth's
+            # blob centre is where a perfect detector finds the smeared blob.
+            shift = paths[:, k].mean(0) - paths[16, k]
+            residuals.append(np.linalg.norm(centres[1] - centres[0] - shift))
+            truth_moved.append(np.linalg.norm(result["blurred"]["tool_blob"][0][k] - centre - shift))
+    assert len(residuals) >= 20
+    # Measured 0.06 px median, 0.25 px at most (the dot also rolls during the exposure); a blur started at the
+    # frame's time instead of centred on it would move the blobs by half their 3-7 px smear.
+    assert np.median(residuals) < 0.1 and max(residuals) < 0.3, residuals
+    assert np.median(truth_moved) < 0.05, truth_moved
+
+
+def test_a_motionless_instrument_is_sharp_at_any_exposure():
+    images = [simulate.Renderer(simulate.scene_for("manual", SEED, n_frames=4, static_tool=True, exposure=e))
+              .render(2, "right")["image"] for e in (0.0, 1.0)]
+    np.testing.assert_array_equal(images[0], images[1])
+
+
+def test_exposure_averages_a_sinusoidal_tremor_by_its_sinc():
+    """Band-limited sub-frame poses: a tremor at f Hz seen over an exposure of e frames reads sinc(f e / fps)."""
+    scene = simulate.scene_for("manual", SEED, n_frames=300, tremor_noise_mm=0.0, tremor_freq_jitter=0.0,
+                               intentional_amplitude_mm=0.0, exposure=0.5)
+    instrument = simulate._instruments(scene)[0]
+    frames = np.arange(30, 270)
+    offsets = np.linspace(-0.25, 0.25, 21)
+    exposed = np.mean([[instrument.pose_at(f, o)[1] for f in frames] for o in offsets], axis=0)
+    tremor = instrument.tip[frames] - instrument.tip[frames].mean(0)
+    ratio = np.linalg.norm(exposed - exposed.mean(0)) / np.linalg.norm(tremor)
+    assert ratio == pytest.approx(np.sinc(scene.tremor_freq_hz * 0.5 / scene.fps), abs=0.01)
+
+
 # ----------------------------------------------------------------------------- visibility
 
 
@@ -327,6 +406,8 @@ def test_bad_settings_raise_input_error(tmp_path):
         simulate.scene_for("laparoscopic", 0)
     with pytest.raises(io.InputError, match="n_frames"):
         simulate.simulate_session(tmp_path, "s", n_frames=0)
+    with pytest.raises(io.InputError, match="exposure is the fraction"):
+        simulate.simulate_session(tmp_path, "s", n_frames=2, exposure=1.5)
     assert not (tmp_path / "s").exists()
     for name in ("../outside", "a/b", "..", ""):
         with pytest.raises(io.InputError, match="expected a folder name"):
@@ -370,7 +451,8 @@ def test_the_shaft_is_shaded_across_its_whole_width():
     for side in ("left", "right"):
         camera = renderer.cameras[side]
         canvas = np.zeros((camera.canvas_size[1], camera.canvas_size[0], 3), np.float32)
-        x0, y0, alpha = renderer._draw_instrument(canvas, camera, *renderer.pose(0, side), instrument, 0)[0]
+        x0, y0, alpha = renderer._draw_instrument(canvas, camera, *renderer.pose(0, side), instrument,
+                                              *instrument.pose_at(0))[0]
         shaft = canvas[y0:y0 + alpha.shape[0], x0:x0 + alpha.shape[1]][alpha > 0.99]
         # The darkest strip is 0.4 x the steel's grey (0.24), a dot's green at least 0.3 x 0.78 (0.23).
         assert shaft.max(axis=1).min() >= 0.2, side

@@ -54,6 +54,29 @@ def test_sinusoid_with_gaps_reads_its_amplitude_and_frequency():
     assert np.isfinite(result.band_displacement_mm[np.isfinite(xyz).all(1)]).all()
 
 
+def exposed_sinusoid(fps, exposure_s, *, freq_hz, amplitude_mm=0.1, seconds=10.0):
+    """What a camera records of a sinusoid along x: each frame's mean position over its exposure."""
+    t = np.arange(int(round(seconds * fps))) / fps
+    within = np.linspace(-exposure_s / 2, exposure_s / 2, 201)
+    xyz = np.zeros((len(t), 3))
+    xyz[:, 0] = amplitude_mm * np.sin(2 * np.pi * freq_hz * (t[:, None] + within) + 0.3).mean(axis=1)
+    return xyz
+
+
+@pytest.mark.parametrize("freq_hz", [5.0, 9.0, 11.0])
+def test_the_exposure_is_divided_out(freq_hz):
+    fps, exposure_s = 30.0, 1 / 30.0
+    xyz = exposed_sinusoid(fps, exposure_s, freq_hz=freq_hz)
+    seen, corrected = (tremor_spectrum(xyz, fps, exposure_s=e) for e in (0.0, exposure_s))
+    # A whole frame's exposure reads sinc(f / fps) of the motion: 11 Hz at 30 fps, 0.79.
+    assert seen.peak_amplitude_mm == pytest.approx(0.1 * np.sinc(freq_hz / fps), rel=0.02)
+    assert corrected.peak_amplitude_mm == pytest.approx(0.1, rel=0.02)
+    assert corrected.band_rms_mm == pytest.approx(0.1 / math.sqrt(2), rel=0.02)
+    assert corrected.exposure_s == exposure_s
+    with pytest.raises(io.InputError, match="exposure 40 ms: expected 0 to one frame interval"):
+        tremor_spectrum(xyz, fps, exposure_s=0.040)
+
+
 def test_voluntary_motion_does_not_change_the_tremor_reading():
     t, xyz = sinusoid(30.0, axis=1)
     slow = 2.0 * np.sin(2 * np.pi * 0.3 * t) + 1.5 * t
@@ -267,6 +290,6 @@ def test_write_spectrum_follows_the_contract(tmp_path):
     assert attrs["peak_freq_hz"] == pytest.approx(7.0, rel=0.02)
     assert attrs["band_rms_mm"] == pytest.approx(result.band_rms_mm)
     assert attrs["session"] == "S01" and attrs["n_segments"] == 1 and not attrs["insufficient"]
-    assert attrs["n_samples"] == 300 and attrs["reason"] == ""
+    assert attrs["n_samples"] == 300 and attrs["reason"] == "" and attrs["exposure_ms"] == 0
     with h5py.File(path) as h5:
         assert h5.attrs["params"]

@@ -83,11 +83,19 @@ def test_missing_required_key(tmp_path, make_session):
         ({"condition": ["manual"]}, "condition", "a non-empty string"),
         ({"fps": 0}, "fps", "a number > 0"),
         ({"fps": -30}, "fps", "a number > 0"),
+        ({"exposure_ms": -1}, "exposure_ms", "a number >= 0, the cameras' exposure time in milliseconds"),
     ],
 )
 def test_wrong_type(tmp_path, make_session, changes, key, expected):
     problem = only_problem(make_session(tmp_path, metadata=changes))
     assert problem.startswith("session.yaml") and f"'{key}'" in problem and expected in problem
+
+
+def test_an_exposure_longer_than_a_frame_interval(tmp_path, make_session):
+    assert validate_session(make_session(tmp_path / "a", metadata={"fps": 25, "exposure_ms": 40})) == []
+    problem = only_problem(make_session(tmp_path / "b", metadata={"fps": 25, "exposure_ms": 41}))
+    assert problem == ("session.yaml: key 'exposure_ms' is 41 ms, longer than a frame interval (40 ms at 25 fps; "
+                       "expected the cameras' exposure time)")
 
 
 def test_session_yaml_not_text(tmp_path, make_session):

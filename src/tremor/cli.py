@@ -76,7 +76,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from tremor import simulate
 
     overrides = {}
-    for key in ("tremor_freq_hz", "tremor_amplitude_mm"):
+    for key in ("tremor_freq_hz", "tremor_amplitude_mm", "exposure"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
     if args.second_instrument:
@@ -145,23 +145,27 @@ def cmd_spectrum(args: argparse.Namespace) -> int:
     problem = spectrum.band_problem(fps, band_hz, fps_source=f"{args.trajectory}:", band_source="--band")
     if problem:
         raise io.InputError(problem)
-    result = spectrum.tremor_spectrum(xyz, fps, band_hz=band_hz)
+    exposure_s = (spectrum.load_exposure_s(args.trajectory) if args.exposure_ms is None
+                  else args.exposure_ms / 1000.0)
+    result = spectrum.tremor_spectrum(xyz, fps, band_hz=band_hz, exposure_s=exposure_s)
     payload = {
         "peak_freq_hz": result.peak_freq_hz,
         "peak_amplitude_mm": result.peak_amplitude_mm,
         "band_rms_mm": result.band_rms_mm,
         "band_hz": list(result.band_hz),
+        "exposure_ms": 1000.0 * exposure_s,
     }
     if result.insufficient:
         payload["insufficient"] = result.reason
     lines = [
-        f"band {result.band_hz[0]:g}-{result.band_hz[1]:g} Hz at {fps:g} samples/s",
+        f"band {result.band_hz[0]:g}-{result.band_hz[1]:g} Hz at {fps:g} samples/s"
+        + (f", exposure {1000 * exposure_s:g} ms divided out" if exposure_s else ""),
         f"peak {result.peak_freq_hz:.2f} Hz, amplitude {result.peak_amplitude_mm:.4f} mm",
         f"band RMS {result.band_rms_mm:.4f} mm",
     ]
     covariance = spectrum.load_covariance(args.trajectory)
     if covariance is not None and not result.insufficient:
-        payload["noise_floor_mm"] = spectrum.noise_floor(covariance, fps, band_hz=band_hz)
+        payload["noise_floor_mm"] = spectrum.noise_floor(covariance, fps, band_hz=band_hz, exposure_s=exposure_s)
         lines.append(f"noise floor {payload['noise_floor_mm']:.4f} mm (the band RMS of the measurement's own noise)")
         payload["band_rms_above_floor_mm"] = spectrum.band_rms_above_floor(result.band_rms_mm, payload["noise_floor_mm"])
         lines.append(f"band RMS less the floor {payload['band_rms_above_floor_mm']:.4f} mm (in power: the tremor's own)")
@@ -202,6 +206,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, nargs=2, default=[640, 480], metavar=("WIDTH", "HEIGHT"))
     p.add_argument("--tremor-freq-hz", dest="tremor_freq_hz", type=float)
     p.add_argument("--tremor-amplitude-mm", dest="tremor_amplitude_mm", type=float)
+    p.add_argument("--exposure", type=float, metavar="FRACTION",
+                   help="shutter open for this fraction of each frame interval: moving dots smear (default 0, sharp)")
     p.add_argument("--second-instrument", action="store_true", help="add a hand-held second green instrument")
     p.add_argument("--static-tool", action="store_true", help="instrument motionless (noise-floor check)")
     p.add_argument("--json", action="store_true")
@@ -231,6 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("trajectory", type=Path)
     p.add_argument("--fps", type=float, help="sampling rate in Hz (read from trajectory.h5 when absent)")
     p.add_argument("--band", type=float, nargs=2, default=None, metavar=("LO", "HI"))
+    p.add_argument("--exposure-ms", type=float, default=None, metavar="MS",
+                   help="the cameras' exposure, divided out of the motion (read from trajectory.h5 when absent)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=cmd_spectrum)
     return parser

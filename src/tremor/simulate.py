@@ -4,8 +4,10 @@ A session folder (CONTRACT.md section 1) is rendered from a physical scene: a
 converging stereo pair with distortion looking down at tissue, a rigid,
 non-coplanar U-shaped holder with blue markers, and an instrument with green
 painted dots that moves (intentional motion plus tremor) while the microscope
-drifts and gets bumped. The truth file ``<session>.truth.h5`` is written
-beside the folder (docs/architecture.md, "The simulator writes...").
+drifts and gets bumped. With an ``exposure`` the moving instruments smear
+over it (motion blur; session.yaml then gives ``exposure_ms``, as a lab's
+camera settings would), the truth being their pose at the frame's time. The
+truth file ``<session>.truth.h5`` is written beside the folder (docs/architecture.md, "The simulator writes...").
 
 Coordinates: the world is frame 0's left-camera frame (x right, y down, z
 along the optical axis, mm). ``T_to_first[i]`` is the pose of frame i's left
@@ -19,8 +21,9 @@ with the same coefficients, so images and truth agree.
 Besides the datasets of docs/architecture.md the truth file holds:
 ``P_left``, ``P_right``; ``background_blob_px_*``, ``tool_blob_px_*``
 (centroid of the visible part of each blob, image px, NaN where unseen: what a
-perfect detector finds; a dot wrapped round the thin shaft and seen obliquely
-has its blob centre up to ~1.5 px off the projection of its point);
+perfect detector finds, averaged over the exposure for a moving dot; a dot
+wrapped round the thin shaft and seen obliquely has its blob centre up to
+~1.5 px off the projection of its point);
 ``tool_facing_*`` (cosine between a dot's normal and the direction to the
 camera, about the shaft axis); ``tool_markers_body`` (the rigid dot model, mm,
 x along the shaft from the tip); ``tool_rotation_first``, ``tool_tip_first``;
@@ -125,6 +128,10 @@ class Scene:
         it stays in view.
     move_duration_s : float
         Duration of each move of the known-motion scenario.
+    exposure : float
+        Fraction of the frame interval the shutter is open: the instruments
+        smear along their motion over it (motion blur; 0 renders them sharp).
+        The truth is the pose at the middle of the exposure, the frame's time.
     noise_sigma, blur_sigma_px, vignetting, flicker, flicker_freq_hz : float
         Sensor noise (fraction of full scale), defocus blur (px at 640 wide),
         corner darkening fraction, illumination flicker (relative amplitude)
@@ -188,6 +195,7 @@ class Scene:
     bump_freq_hz: float = 4.0
     microscope_moves_mm: tuple[float, ...] | None = None
     move_duration_s: float = 0.6
+    exposure: float = 0.0
     noise_sigma: float = 0.012
     blur_sigma_px: float = 0.8
     vignetting: float = 0.45
@@ -697,10 +705,43 @@ class _Instrument:
     tremor: np.ndarray          # (n, 3) tremor part of the translation
     grey: float
     green: np.ndarray = field(default_factory=lambda: np.array([0.45, 0.78, 0.22], np.float32))
+    _tip_fine: np.ndarray | None = field(default=None, repr=False)
 
     def markers(self) -> np.ndarray:
         """(n, k, 3) dot centres in the world."""
         return np.einsum("nij,kj->nki", self.rotation, self.body) + self.tip[:, None, :]
+
+    def pose_at(self, frame: int, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(rotation (3, 3), tip (3,)) at ``frame + offset`` (|offset| <= 1 frame), between the frames.
+
+        The tip (tremor up to near the Nyquist frequency) is interpolated band-limited: a straight line
+        between frames would flatten a 9 Hz tremor at 30 fps by a fifth over a half-frame exposure. The
+        rotation (slow roll and tilt) is interpolated along the shortest turn.
+        """
+        if offset == 0.0:
+            return self.rotation[frame], self.tip[frame]
+        other = int(np.clip(frame + np.sign(offset), 0, len(self.tip) - 1))
+        share = abs(offset) if other != frame else 0.0
+        turn = Rotation.from_matrix(self.rotation[frame].T @ self.rotation[other]).as_rotvec()
+        rotation = self.rotation[frame] @ Rotation.from_rotvec(share * turn).as_matrix()
+        fine = self._fine_tip()
+        position = float(np.clip((frame + offset) * _TIME_UPSAMPLING, 0, len(fine) - 1))
+        below = min(int(position), len(fine) - 2) if len(fine) > 1 else 0
+        weight = position - below
+        tip = fine[below] if len(fine) == 1 else (1 - weight) * fine[below] + weight * fine[below + 1]
+        return rotation, tip
+
+    def _fine_tip(self) -> np.ndarray:
+        """(n * _TIME_UPSAMPLING, 3) tip, band-limited between the frames (made once)."""
+        if self._tip_fine is None:
+            if len(self.tip) < 2:
+                self._tip_fine = self.tip.copy()
+            else:
+                # About the mean: the filter's DC gain is 1 only to ~1e-3 of the 190 mm working distance.
+                middle = self.tip.mean(axis=0)
+                self._tip_fine = middle + signal.resample_poly(self.tip - middle, _TIME_UPSAMPLING, 1, axis=0,
+                                                               padtype="line")
+        return self._tip_fine
 
 
 def _axis_frame(azimuth: np.ndarray, elevation: np.ndarray, roll: np.ndarray) -> np.ndarray:
@@ -814,6 +855,11 @@ def _polygon_area(polygon: np.ndarray) -> float:
     return 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
 
 
+# Motion blur: at most this many steps between the sub-frame poses an instrument is drawn at.
+_MAX_EXPOSURE_STEPS = 8
+# Motion blur: the tip's sub-frame positions come from its path resampled at this many times the frame rate.
+_TIME_UPSAMPLING = 16
+
 _CIRCLE = np.stack([np.cos(np.linspace(0, 2 * np.pi, 48, endpoint=False)),
                     np.sin(np.linspace(0, 2 * np.pi, 48, endpoint=False))], axis=1)
 
@@ -908,9 +954,10 @@ class Renderer:
         _shade(canvas, shadow, scene.shadow_strength, 3.0 * size[0] / 640)
         depth = [float((m[frame] @ Rcw.T + tcw)[:, 2].mean()) for m in self.instrument_markers]
         order = np.argsort(depth)[::-1]
-        alphas, dots = {}, {}
+        alphas, dots, smear = {}, {}, {}
         for j in order:
-            alphas[j], dots[j] = self._draw_instrument(canvas, camera, Rcw, tcw, self.instruments[j], frame)
+            alphas[j], dots[j], smear[j] = self._draw_moving_instrument(canvas, camera, Rcw, tcw,
+                                                                        self.instruments[j], frame)
         occluder = np.zeros((size[1], size[0]), np.float32)
         after = {}
         for j in order[::-1]:
@@ -925,7 +972,7 @@ class Renderer:
         result["tool_visible"], result["tool_blob"], result["tool_facing"], tool_cov = [], [], [], []
         for j in range(len(self.instruments)):
             patches, fronts, facing = dots[j]
-            visible, blob, cov = self._visible(camera, patches, fronts, after[j], coverage)
+            visible, blob, cov = self._visible(camera, patches, fronts, after[j], coverage, smear[j])
             result["tool_visible"].append(visible)
             result["tool_blob"].append(blob)
             result["tool_facing"].append(facing)
@@ -982,10 +1029,45 @@ class Renderer:
             region += a * colour
         return patches
 
-    def _draw_instrument(self, canvas, camera, Rcw, tcw, inst: _Instrument, frame: int):
-        rotation = inst.rotation[frame]
+    def _draw_moving_instrument(self, canvas, camera, Rcw, tcw, inst: _Instrument, frame: int):
+        """Draw an instrument smeared over the exposure.
+
+        Returns its alpha and dots at the frame's own time, and (k, 2) how far, canvas px, each dot's mean
+        position over the exposure lies from that (on a curved path, e.g. a tremor's, it is not the middle).
+        """
+        offsets = self._exposure_offsets(camera, Rcw, tcw, inst, frame)
+        if len(offsets) == 1:
+            return (*self._draw_instrument(canvas, camera, Rcw, tcw, inst, *inst.pose_at(frame)),
+                    np.zeros((len(inst.body), 2)))
+        behind = canvas.copy()
+        canvas[:] = 0
+        path = []
+        for k, offset in enumerate(offsets):
+            layer = behind.copy()
+            rotation, tip = inst.pose_at(frame, offset)
+            drawn = self._draw_instrument(layer, camera, Rcw, tcw, inst, rotation, tip)
+            path.append(_to_canvas(camera, (inst.body @ rotation.T + tip) @ Rcw.T + tcw))
+            if k == len(offsets) // 2:
+                at_frame = drawn
+            canvas += layer
+        canvas *= np.float32(1 / len(offsets))
+        path = np.array(path)
+        return (*at_frame, path.mean(axis=0) - path[len(offsets) // 2])
+
+    def _exposure_offsets(self, camera, Rcw, tcw, inst: _Instrument, frame: int) -> np.ndarray:
+        """Sub-frame times (frames) to draw at: an odd number, about one canvas pixel of the dots' smear apart."""
+        half = 0.5 * self.scene.exposure
+        if half <= 0:
+            return np.zeros(1)
+        ends = [_to_canvas(camera, (inst.body @ rotation.T + tip) @ Rcw.T + tcw)
+                for rotation, tip in (inst.pose_at(frame, -half), inst.pose_at(frame, half))]
+        smear = float(np.nanmax(np.linalg.norm(ends[1] - ends[0], axis=1), initial=0.0))
+        steps = min(2 * math.ceil(smear / 2), _MAX_EXPOSURE_STEPS)
+        return np.linspace(-half, half, steps + 1) if steps else np.zeros(1)
+
+    def _draw_instrument(self, canvas, camera, Rcw, tcw, inst: _Instrument, rotation: np.ndarray, tip: np.ndarray):
         axis_c = Rcw @ rotation[:, 0]
-        tip_c = Rcw @ inst.tip[frame] + tcw
+        tip_c = Rcw @ tip + tcw
         far_c = tip_c + inst.length * axis_c
         view = tip_c + 10.0 * axis_c
         view /= np.linalg.norm(view)
@@ -1021,7 +1103,7 @@ class Renderer:
             region = canvas[y0:y0 + alpha.shape[0], x0:x0 + alpha.shape[1]]
             region *= 1 - a
             region += a * colour
-        centre_body = rotation.T @ (-Rcw.T @ tcw - inst.tip[frame])
+        centre_body = rotation.T @ (-Rcw.T @ tcw - tip)
         for along, angle in zip(inst.body[:, 0], inst.angles):
             towards_body = centre_body[1:]
             distance = float(np.hypot(*towards_body))
@@ -1038,7 +1120,7 @@ class Renderer:
                 continue
             theta = front[:, 0] + view_angle
             body = np.column_stack([front[:, 1], inst.radius * np.cos(theta), inst.radius * np.sin(theta)])
-            points_c = (body @ rotation.T + inst.tip[frame]) @ Rcw.T + tcw
+            points_c = (body @ rotation.T + tip) @ Rcw.T + tcw
             patch = _coverage(_to_canvas(camera, points_c), camera.canvas_size)
             patches.append(patch)
             if patch is None:
@@ -1048,7 +1130,8 @@ class Renderer:
             _blend(canvas, patch[0], patch[1], patch[2], inst.green * np.float32(level))
         return filled, (patches, fronts, np.array(facing))
 
-    def _visible(self, camera, patches, fronts, occluder, coverage):
+    def _visible(self, camera, patches, fronts, occluder, coverage, smear=None):
+        """Visible fractions, blob centroids (image px; moved by ``smear``, (k, 2) canvas px), coverage maps."""
         visible = np.zeros(len(patches))
         centres = np.full((len(patches), 2), np.nan)
         maps = []
@@ -1068,6 +1151,8 @@ class Renderer:
                 full = np.zeros((camera.canvas_size[1], camera.canvas_size[0]), np.float32)
                 full[y0:y0 + h, x0:x0 + w] = seen
                 maps.append(cv2.remap(full, camera.map_x, camera.map_y, cv2.INTER_LINEAR))
+        if smear is not None:
+            centres += smear
         return np.clip(visible, 0.0, 1.0), _canvas_to_image(camera, centres), maps
 
 
@@ -1299,6 +1384,9 @@ def simulate_session(out_dir, session: str, *, condition: str = "manual", subjec
             f"session {session!r}: needs n_frames >= 1, fps > 0, image_size >= 64 px, n_background_markers >= 3, "
             f"n_tool_markers >= 1 and n_calibration_views >= 1 (got {scene.n_frames}, {scene.fps}, "
             f"{scene.image_size}, {scene.n_background_markers}, {scene.n_tool_markers}, {scene.n_calibration_views})")
+    if not 0 <= scene.exposure <= 1:
+        raise io.InputError(f"session {session!r}: exposure is the fraction of the frame interval the shutter is open, "
+                            f"0 to 1 (got {scene.exposure})")
     if session in ("", ".", "..") or Path(session).name != session or "\\" in session:
         raise io.InputError(f"session {session!r}: expected a folder name (no path separators), the session's id")
     out_dir = Path(out_dir)
@@ -1354,6 +1442,7 @@ def _session_yaml(scene: Scene) -> dict:
         content["subject"] = scene.subject
     content.update({
         "fps": float(scene.fps),
+        **({"exposure_ms": round(1000.0 * scene.exposure / scene.fps, 6)} if scene.exposure > 0 else {}),
         "checkerboard": {"inner_corners": [int(v) for v in scene.inner_corners], "square_mm": float(scene.square_mm)},
         "background": {"marker_count": int(scene.n_background_markers)},
         "tool": {"marker_count": int(scene.n_tool_markers)},

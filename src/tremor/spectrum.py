@@ -16,6 +16,11 @@ below 0.5 %), and the segments' amplitude spectra are averaged weighted by
 their lengths. The Welch PSD is formed the same way (per segment, common
 ``nfft``, length-weighted mean).
 
+A camera records each frame's mean position over its exposure, which scales
+a motion at f Hz by sinc(f * exposure) (a 10 Hz tremor filmed at 1/60 s reads
+5 % low, at 1/30 s 17 %). Given the exposure, each segment has that divided
+out first, so that every figure here is the motion's own.
+
 The tremor peak is the frequency in the band where the summed amplitude
 spectrum rises most (in mm) above its own smooth background (a running median
 ``background_width_hz`` wide), not merely where it is largest: slow voluntary
@@ -92,6 +97,8 @@ class SpectrumResult:
         True when no segment is long enough for the band.
     reason : str
         Why the result is insufficient; empty otherwise.
+    exposure_s : float
+        The camera exposure divided out of the trajectory, s (0: none).
     """
 
     freq_hz: np.ndarray
@@ -110,6 +117,7 @@ class SpectrumResult:
     n_segments: int
     insufficient: bool
     reason: str
+    exposure_s: float = 0.0
 
 
 def load_trajectory(path: str | os.PathLike) -> tuple[np.ndarray, float | None]:
@@ -157,6 +165,15 @@ def _load_h5(path: Path) -> tuple[np.ndarray, float | None]:
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise io.InputError(f"{path}: dataset 'xyz' has shape {xyz.shape}, expected (n, 3)")
     return xyz, None if fps is None else float(fps)
+
+
+def load_exposure_s(path: str | os.PathLike) -> float:
+    """trajectory.h5's camera exposure (attribute ``exposure_ms``) in s; 0 where the file records none."""
+    path = Path(path)
+    if path.suffix.lower() not in (".h5", ".hdf5"):
+        return 0.0
+    with h5py.File(path, "r") as h5:
+        return float(h5.attrs.get("exposure_ms", 0.0)) / 1000.0
 
 
 def load_covariance(path: str | os.PathLike) -> np.ndarray | None:
@@ -291,6 +308,35 @@ def _even_fft_length(n: int) -> int:
     return 2 * fft.next_fast_len(int(math.ceil(n / 2)))
 
 
+def undo_exposure(segment: np.ndarray, fps: float, exposure_s: float) -> np.ndarray:
+    """A segment as an instantaneous shutter would have sampled it: the exposure's average divided out.
+
+    Averaging over an exposure of e seconds multiplies a motion at f Hz by sinc(f e), which is 0.64 at
+    the Nyquist frequency for an exposure of the whole frame interval: dividing by it in the frequency
+    domain, exact for that model, amplifies by at most 1.57. The segment is mirrored first so that the
+    FFT sees no jump at its ends.
+
+    Parameters
+    ----------
+    segment : (L, 3) ndarray
+        Positions without gaps, mm.
+    fps : float
+        Sampling rate, Hz.
+    exposure_s : float
+        Exposure time, s (0 returns the segment as it is).
+
+    Returns
+    -------
+    (L, 3) ndarray
+        The positions with the exposure's averaging undone, mm.
+    """
+    if exposure_s <= 0:
+        return segment
+    mirrored = np.concatenate([segment, segment[::-1]])
+    gain = np.sinc(fft.rfftfreq(len(mirrored), 1 / fps) * exposure_s)
+    return fft.irfft(fft.rfft(mirrored, axis=0) / gain[:, None], n=len(mirrored), axis=0)[:len(segment)]
+
+
 def _amplitude_spectrum(segments: list[np.ndarray], nfft: int) -> np.ndarray:
     total = np.zeros((nfft // 2 + 1, 3))
     weight = 0
@@ -399,6 +445,7 @@ def tremor_spectrum(
     background_width_hz: float = 2.0,
     filter_order: int = 8,
     ar_order: int = 8,
+    exposure_s: float = 0.0,
 ) -> SpectrumResult:
     """Amplitude spectra, PSD, tremor peak and band RMS of a 3D trajectory.
 
@@ -433,6 +480,10 @@ def tremor_spectrum(
         95-98 % (a 4.5 Hz Parkinsonian tremor read 19 % low).
     ar_order : int
         Order of the autoregressive model that fills the short gaps.
+    exposure_s : float
+        The cameras' exposure time, s, at most one frame interval: the
+        motion each frame averages over, divided out of every segment
+        (0: taken as instantaneous).
 
     Returns
     -------
@@ -443,8 +494,8 @@ def tremor_spectrum(
     Raises
     ------
     io.InputError
-        When ``xyz`` is not (n, 3), ``fps`` is not positive, or the band is
-        not inside (0, fps/2].
+        When ``xyz`` is not (n, 3), ``fps`` is not positive, the band is
+        not inside (0, fps/2], or the exposure is not within one frame interval.
     """
     xyz = np.asarray(xyz, dtype=float)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
@@ -454,6 +505,9 @@ def tremor_spectrum(
     problem = band_problem(fps, band_hz, fps_source="the sampling rate", band_source="band_hz")
     if problem:
         raise io.InputError(problem)
+    if not 0 <= exposure_s <= 1 / fps * (1 + 1e-9):
+        raise io.InputError(f"exposure {exposure_s * 1000:g} ms: expected 0 to one frame interval "
+                            f"({1000 / fps:g} ms at {fps:g} fps)")
     low, high = (float(edge) for edge in band_hz)
     valid = np.isfinite(xyz).all(axis=1)
     min_length = int(math.ceil(min_cycles * fps / low))
@@ -486,6 +540,7 @@ def tremor_spectrum(
             n_samples=int(valid.sum()),
             n_segments=0,
             insufficient=True,
+            exposure_s=float(exposure_s),
             reason=(
                 f"no stretch without a gap longer than {max_gap_s:g} s lasts {min_cycles:g} periods of "
                 f"{low:g} Hz ({min_length} samples at {fps:g} Hz); the longest has {longest} samples"
@@ -503,7 +558,7 @@ def tremor_spectrum(
     padlen = int(3 * fps / cutoff)
     involuntary = []
     for start, stop in segments:
-        filled = fill_gaps(xyz[start:stop], ar_order=ar_order)
+        filled = undo_exposure(fill_gaps(xyz[start:stop], ar_order=ar_order), fps, exposure_s)
         lowpass = _zero_phase(lowpass_sos, filled, padlen)
         lowpass_xyz[start:stop] = lowpass
         band_displacement[start:stop] = _zero_phase(band_sos, filled, padlen)
@@ -536,6 +591,7 @@ def tremor_spectrum(
         n_segments=len(segments),
         insufficient=False,
         reason="",
+        exposure_s=float(exposure_s),
     )
 
 
@@ -632,7 +688,8 @@ def write_spectrum(
     ``lowpass_xyz``. Attributes: ``band_hz``, ``peak_freq_hz``,
     ``peak_amplitude_mm``, ``band_rms_mm``, ``fps``, ``n_samples``,
     ``n_segments``, ``insufficient``, ``reason``, ``noise_floor_mm``
-    (:func:`noise_floor`; NaN where the trajectory carries no covariance).
+    (:func:`noise_floor`; NaN where the trajectory carries no covariance),
+    ``exposure_ms`` (the exposure divided out; 0 for none).
     """
     datasets = {
         "freq_hz": result.freq_hz,
@@ -654,5 +711,6 @@ def write_spectrum(
         "insufficient": bool(result.insufficient),
         "reason": result.reason,
         "noise_floor_mm": float(noise_floor_mm),
+        "exposure_ms": 1000.0 * float(result.exposure_s),
     }
     return io.write_h5(path, datasets, session=session, params=params, attrs=attrs)

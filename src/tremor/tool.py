@@ -1596,8 +1596,12 @@ def trajectory(
 
 
 def write_trajectory(path: str | os.PathLike, traj: Mapping[str, Any], *, session: str,
-                     params: Mapping[str, Any], fps: float, model: np.ndarray | None = None) -> os.PathLike:
+                     params: Mapping[str, Any], fps: float, model: np.ndarray | None = None,
+                     exposure_ms: float = 0.0) -> os.PathLike:
     """Write trajectory.h5: ``xyz``, ``xyz_raw``, ``xyz_covariance`` (when given), the per-frame flags, attr ``fps``.
+
+    Attribute ``exposure_ms``: the cameras' exposure (session.yaml; 0 where not given), which the
+    spectrum divides out.
 
     With ``model`` ((m, 3) mm, the instrument's markers in its own
     coordinates, of which ``xyz`` is the centroid) also ``tool_model`` and
@@ -1614,7 +1618,7 @@ def write_trajectory(path: str | os.PathLike, traj: Mapping[str, Any], *, sessio
     if traj.get("xyz_covariance") is not None:
         datasets["xyz_covariance"] = np.asarray(traj["xyz_covariance"], dtype=float)
     attrs = {"fps": float(fps), "method": str(traj.get("method", "rigid_model")),
-             "insufficient": bool(traj.get("insufficient", False))}
+             "insufficient": bool(traj.get("insufficient", False)), "exposure_ms": float(exposure_ms)}
     if model is not None:
         datasets["tool_model"] = np.asarray(model, dtype=float).reshape(-1, 3)
         attrs["model_markers"] = len(datasets["tool_model"])

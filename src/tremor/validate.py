@@ -209,6 +209,8 @@ def validate_session(session_dir: str | os.PathLike, defaults: Mapping[str, Any]
         problems = check_metadata(session, defaults)
     fps_given = isinstance(session, Mapping) and "fps" in merge_defaults(defaults, session)
     video_problems, video_size = _check_videos(session_dir, fps_given=fps_given)
+    if not problems and not video_problems:
+        problems.extend(_check_exposure(session_dir, merge_defaults(defaults, session)))
     return [
         *problems,
         *video_problems,
@@ -224,6 +226,17 @@ def format_problems(session_dir: str | os.PathLike, problems: list[str]) -> str:
         return f"{session_dir}: valid session folder"
     header = f"{session_dir}: {len(problems)} problem{'s' if len(problems) > 1 else ''} (see CONTRACT section 1)"
     return "\n".join([header, *(f"  - {problem}" for problem in problems)])
+
+
+def _check_exposure(session_dir: Path, session: Mapping[str, Any]) -> list[str]:
+    exposure_ms = session.get("exposure_ms")
+    if exposure_ms is None:
+        return []
+    fps = session.get("fps") or io.video_info(session_dir / VIDEO_NAMES["left"])["fps"]
+    if exposure_ms > 1000.0 / fps * (1 + 1e-9):
+        return [f"{SESSION_FILE}: key 'exposure_ms' is {exposure_ms:g} ms, longer than a frame interval "
+                f"({1000.0 / fps:g} ms at {fps:g} fps; expected the cameras' exposure time)"]
+    return []
 
 
 def _check_videos(session_dir: Path, *, fps_given: bool) -> tuple[list[str], tuple[int, int] | None]:

@@ -29,7 +29,7 @@ rule trajectory:
     output:
         result("trajectory.h5"),
     params:
-        read_keys=session_keys("tool", "fps"),
+        read_keys=session_keys("tool", "fps", "exposure_ms"),
         session_defaults=config["session_defaults"],
         trajectory=config["trajectory"],
         color_markers=color_markers_dir,

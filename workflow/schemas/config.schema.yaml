@@ -30,6 +30,11 @@ properties:
         condition: {enum: [manual, robot]}
         subject: {type: string}
         seed: {type: integer, minimum: 0}
+        exposure:
+          type: number
+          minimum: 0
+          maximum: 1
+          description: the cameras' shutter open for this fraction of each frame interval (motion blur; default 0)
   chunk_frames:
     type: integer
     minimum: 30

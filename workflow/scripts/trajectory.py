@@ -26,4 +26,5 @@ track = tool.track_tool(
 )
 path = tool.trajectory(track, T_to_first, fps, method=params["method"], tool_xyz=points["tool_xyz"], tool_frame=points["tool_frame"])
 tool.write_trajectory(snakemake.output[0], path, session=session, params=params, fps=fps,
-                      model=model if params["method"] == "rigid_model" else None)
+                      model=model if params["method"] == "rigid_model" else None,
+                      exposure_ms=meta.get("exposure_ms", 0.0))

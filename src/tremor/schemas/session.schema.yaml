@@ -20,6 +20,12 @@ properties:
     type: number
     exclusiveMinimum: 0
     description: a number > 0, the frame rate in frames per second (overrides the videos' own)
+  exposure_ms:
+    type: number
+    minimum: 0
+    description: >-
+      a number >= 0, the cameras' exposure time in milliseconds, at most one frame interval (the spectrum
+      divides out the motion it averages; 0 or absent: none)
   checkerboard:
     type: object
     additionalProperties: false
