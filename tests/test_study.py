@@ -1,4 +1,5 @@
 """The comparison of conditions on small studies of the shapes users run."""
+import numpy as np
 import pytest
 
 from tremor import study
@@ -7,6 +8,16 @@ from tremor import study
 def _row(session, condition, subject, value, insufficient=False):
     return {"session": session, "condition": condition, "subject": subject, "insufficient": insufficient,
             "band_rms_mm": None if insufficient else value}
+
+
+def test_the_summary_says_what_exposure_the_spectrum_divided_out():
+    common = dict(calibration_attrs={"rms_px": 0.1}, residual_mm=np.zeros(3), trajectory={"xyz": np.zeros((3, 3))},
+                  fps=30.0)
+    attrs = {"peak_freq_hz": 9.0, "peak_amplitude_mm": 0.05, "band_rms_mm": 0.04, "insufficient": False}
+    meta = {"condition": "manual"}
+    assert study.session_summary("S01", meta, spectrum_attrs=attrs, **common)["exposure_ms"] == 0.0
+    summary = study.session_summary("S01", meta, spectrum_attrs={**attrs, "exposure_ms": 10.0}, **common)
+    assert summary["exposure_ms"] == 10.0
 
 
 def test_a_study_naming_its_two_conditions_otherwise_is_compared():

@@ -191,7 +191,8 @@ def session_summary(
     spectrum_attrs : dict
         Attributes of spectrum.h5 (peak, band RMS, ``insufficient``,
         ``reason``, ``noise_floor_mm``: the band RMS measurement noise alone
-        gives; ``band_rms_above_floor_mm`` is the band RMS less it, in power).
+        gives; ``band_rms_above_floor_mm`` is the band RMS less it, in power;
+        ``exposure_ms``, the exposure the spectrum divided out).
     truth_spectrum : SpectrumResult, optional
         The same analysis of the simulator's true instrument centroid
         (simulated sessions only).
@@ -217,6 +218,7 @@ def session_summary(
         "noise_floor_mm": float(spectrum_attrs.get("noise_floor_mm", float("nan"))),
     }
     summary["band_rms_above_floor_mm"] = spectrum.band_rms_above_floor(summary["band_rms_mm"], summary["noise_floor_mm"])
+    summary["exposure_ms"] = float(spectrum_attrs.get("exposure_ms", 0.0))
     if truth_spectrum is not None:
         summary.update(
             true_peak_freq_hz=float(truth_spectrum.peak_freq_hz),
