@@ -74,14 +74,18 @@ def _run_tool(rig, points, n_frames, marker_count, T, annotated):
     return model, track
 
 
-@pytest.fixture(scope="module")
-def session(tmp_path_factory):
-    truth, rig, points, motion, annotated = _rendered(tmp_path_factory.mktemp("motion"), "motion", N_FRAMES,
-                                                      second_instrument=True)
+def _tracked(tmp_path_factory, name, **scene):
+    """A rendered session of N_FRAMES (see ``_rendered``), its instrument modelled and tracked."""
+    truth, rig, points, motion, annotated = _rendered(tmp_path_factory.mktemp(name), name, N_FRAMES, **scene)
     T = motion["T_to_first"]
     model, track = _run_tool(rig, points, N_FRAMES, truth["tool_markers_body"].shape[0], T, annotated)
-    path = tool.trajectory(track, T, FPS)
-    return {"truth": truth, "points": points, "motion": motion, "model": model, "track": track, "path": path}
+    return {"truth": truth, "points": points, "motion": motion, "model": model, "track": track,
+            "path": tool.trajectory(track, T, FPS)}
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    return _tracked(tmp_path_factory, "motion", second_instrument=True)
 
 
 @pytest.fixture(scope="module")
@@ -101,31 +105,19 @@ def static_session(tmp_path_factory):
 @pytest.fixture(scope="module")
 def blurred_session(tmp_path_factory):
     """The instrument filmed at a 1/60 s exposure: its moving dots smear (3-7 px per frame at its fastest)."""
-    truth, rig, points, motion, annotated = _rendered(tmp_path_factory.mktemp("blurred"), "blurred", N_FRAMES,
-                                                      exposure=EXPOSURE)
-    T = motion["T_to_first"]
-    model, track = _run_tool(rig, points, N_FRAMES, truth["tool_markers_body"].shape[0], T, annotated)
-    return {"truth": truth, "model": model, "path": tool.trajectory(track, T, FPS)}
+    return _tracked(tmp_path_factory, "blurred", exposure=EXPOSURE)
 
 
 @pytest.fixture(scope="module")
 def crossing_session(tmp_path_factory):
     """The second instrument's tip held among the first's dots, 3 mm nearer the microscope, as in tying a knot."""
-    truth, rig, points, motion, annotated = _rendered(tmp_path_factory.mktemp("crossing"), "crossing", N_FRAMES,
-                                                      second_instrument=True, second_tip_mm=(2.0, -2.0, -3.0))
-    T = motion["T_to_first"]
-    model, track = _run_tool(rig, points, N_FRAMES, truth["tool_markers_body"].shape[0], T, annotated)
-    return {"truth": truth, "points": points, "track": track, "path": tool.trajectory(track, T, FPS)}
+    return _tracked(tmp_path_factory, "crossing", second_instrument=True, second_tip_mm=(2.0, -2.0, -3.0))
 
 
 @pytest.fixture(scope="module")
 def pairs_crossing_session(tmp_path_factory):
     """As ``crossing_session`` on seed 2: the first instrument shows mostly two of its four dots, the second three."""
-    truth, rig, points, motion, annotated = _rendered(tmp_path_factory.mktemp("pairs"), "pairs", N_FRAMES, seed=2,
-                                                      second_instrument=True, second_tip_mm=(2.0, -2.0, -3.0))
-    T = motion["T_to_first"]
-    model, track = _run_tool(rig, points, N_FRAMES, truth["tool_markers_body"].shape[0], T, annotated)
-    return {"truth": truth, "points": points, "model": model, "track": track, "path": tool.trajectory(track, T, FPS)}
+    return _tracked(tmp_path_factory, "pairs", seed=2, second_instrument=True, second_tip_mm=(2.0, -2.0, -3.0))
 
 
 def _working_area_errors(truth, T):
