@@ -855,7 +855,7 @@ def _polygon_area(polygon: np.ndarray) -> float:
     return 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
 
 
-# Motion blur: at most this many steps between the sub-frame poses an instrument is drawn at.
+# Motion blur: an instrument is drawn at no more than this many sub-frame poses plus one.
 _MAX_EXPOSURE_STEPS = 8
 # Motion blur: the tip's sub-frame positions come from its path resampled at this many times the frame rate.
 _TIME_UPSAMPLING = 16
@@ -1055,15 +1055,20 @@ class Renderer:
         return (*at_frame, path.mean(axis=0) - path[len(offsets) // 2])
 
     def _exposure_offsets(self, camera, Rcw, tcw, inst: _Instrument, frame: int) -> np.ndarray:
-        """Sub-frame times (frames) to draw at: an odd number, about one canvas pixel of the dots' smear apart."""
-        half = 0.5 * self.scene.exposure
-        if half <= 0:
+        """Sub-frame times (frames) to draw at: an odd number, about one canvas pixel of the dots' smear apart.
+
+        Each stands for an equal share of the exposure, at its middle: samples at both ends of the exposure,
+        equally weighted, would weigh its ends twice (a 10 Hz motion at a 1/60 s exposure reads 0.91 of itself
+        from three such samples instead of the shutter's 0.955).
+        """
+        exposure = self.scene.exposure
+        if exposure <= 0:
             return np.zeros(1)
         ends = [_to_canvas(camera, (inst.body @ rotation.T + tip) @ Rcw.T + tcw)
-                for rotation, tip in (inst.pose_at(frame, -half), inst.pose_at(frame, half))]
+                for rotation, tip in (inst.pose_at(frame, -exposure / 2), inst.pose_at(frame, exposure / 2))]
         smear = float(np.nanmax(np.linalg.norm(ends[1] - ends[0], axis=1), initial=0.0))
-        steps = min(2 * math.ceil(smear / 2), _MAX_EXPOSURE_STEPS)
-        return np.linspace(-half, half, steps + 1) if steps else np.zeros(1)
+        count = min(2 * math.ceil(smear / 2), _MAX_EXPOSURE_STEPS) + 1
+        return exposure * ((np.arange(count) + 0.5) / count - 0.5)
 
     def _draw_instrument(self, canvas, camera, Rcw, tcw, inst: _Instrument, rotation: np.ndarray, tip: np.ndarray):
         axis_c = Rcw @ rotation[:, 0]
