@@ -252,7 +252,7 @@ def test_static_tool_and_known_moves():
 # ----------------------------------------------------------------------------- motion blur
 
 
-def _green_blobs(image: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+def _green_blobs(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Greenness (how far green exceeds red and blue) of a noise-free render, and its blobs' labels."""
     b, g, r = (image[..., c].astype(float) for c in range(3))
     green = np.clip(g - np.maximum(b, r) - 3, 0, None)
@@ -303,10 +303,10 @@ def test_motion_blur_smears_a_moving_dot_along_its_path_about_its_true_centre():
             residuals.append(np.linalg.norm(centres[1] - centres[0] - shift))
             truth_moved.append(np.linalg.norm(result["blurred"]["tool_blob"][0][k] - centre - shift))
     assert len(residuals) >= 20
-    # Measured 0.06 px median, 0.25 px at most (the dot also rolls during the exposure); a blur started at the
-    # frame's time instead of centred on it would move the blobs by half their 3-7 px smear.
-    assert np.median(residuals) < 0.1 and max(residuals) < 0.3, residuals
-    assert np.median(truth_moved) < 0.05, truth_moved
+    # Measured 0.031 px median, 0.15 px at most (the dot also rolls during the exposure), the truth's 0.009 px; a
+    # blur started at the frame's time instead of centred on it would move the blobs by half their 3-7 px smear.
+    assert np.median(residuals) < 0.06 and max(residuals) < 0.25, residuals
+    assert np.median(truth_moved) < 0.02, truth_moved
 
 
 def test_a_motionless_instrument_is_sharp_at_any_exposure():
@@ -326,6 +326,16 @@ def test_exposure_averages_a_sinusoidal_tremor_by_its_sinc():
     tremor = instrument.tip[frames] - instrument.tip[frames].mean(0)
     ratio = np.linalg.norm(exposed - exposed.mean(0)) / np.linalg.norm(tremor)
     assert ratio == pytest.approx(np.sinc(scene.tremor_freq_hz * 0.5 / scene.fps), abs=0.01)
+    # The poses a frame is drawn at average a motion as the open shutter does, however few they are.
+    renderer = simulate.Renderer(scene)
+    camera = renderer.cameras["left"]
+    for frame in range(0, 300, 7):
+        offsets = renderer._exposure_offsets(camera, *renderer.pose(frame, "left"), instrument, frame)
+        assert len(offsets) % 2 == 1 and offsets[len(offsets) // 2] == pytest.approx(0.0, abs=1e-12)
+        for freq_hz in (5.0, 10.0, 14.0):
+            drawn = np.cos(2 * np.pi * freq_hz * offsets / scene.fps).mean()
+            # Off by at most 0.009 (three poses, 14 Hz); poses from one end of the exposure to the other, 0.084.
+            assert drawn == pytest.approx(np.sinc(freq_hz * 0.5 / scene.fps), abs=0.01), (frame, offsets)
 
 
 # ----------------------------------------------------------------------------- visibility
