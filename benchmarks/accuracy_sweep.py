@@ -131,7 +131,8 @@ def main() -> None:
     parser.add_argument("--conditions", nargs="+", default=["manual", "robot"])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--frames", type=int, default=90)
-    parser.add_argument("--exposure", type=float, default=0.0, help="fraction of the frame interval the shutter is open")
+    parser.add_argument("--exposure", type=float, default=0.0,
+                        help="fraction of the frame interval the shutter is open")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, help="keep the rendered sessions here (default: a temporary folder)")
     args = parser.parse_args()
@@ -139,7 +140,8 @@ def main() -> None:
                "error"]
     with tempfile.TemporaryDirectory() as scratch:
         out = str(args.out or scratch)
-        jobs = [(s, c, v, args.frames, args.exposure, out) for s in args.seeds for c in args.conditions for v in args.variants]
+        jobs = [(s, c, v, args.frames, args.exposure, out)
+                for s in args.seeds for c in args.conditions for v in args.variants]
         print("\t".join(columns), flush=True)
         with ProcessPoolExecutor(args.jobs) as pool:
             for row in pool.map(run_session, jobs):

@@ -7,7 +7,8 @@ painted dots that moves (intentional motion plus tremor) while the microscope
 drifts and gets bumped. With an ``exposure`` the moving instruments smear
 over it (motion blur; session.yaml then gives ``exposure_ms``, as a lab's
 camera settings would), the truth being their pose at the frame's time. The
-truth file ``<session>.truth.h5`` is written beside the folder (docs/architecture.md, "The simulator writes...").
+truth file ``<session>.truth.h5`` is written beside the folder
+(docs/architecture.md, "The simulator writes...").
 
 Coordinates: the world is frame 0's left-camera frame (x right, y down, z
 along the optical axis, mm). ``T_to_first[i]`` is the pose of frame i's left
@@ -718,30 +719,29 @@ class _Instrument:
         between frames would flatten a 9 Hz tremor at 30 fps by a fifth over a half-frame exposure. The
         rotation (slow roll and tilt) is interpolated along the shortest turn.
         """
-        if offset == 0.0:
+        if offset == 0.0 or len(self.tip) < 2:
             return self.rotation[frame], self.tip[frame]
         other = int(np.clip(frame + np.sign(offset), 0, len(self.tip) - 1))
         share = abs(offset) if other != frame else 0.0
         turn = Rotation.from_matrix(self.rotation[frame].T @ self.rotation[other]).as_rotvec()
         rotation = self.rotation[frame] @ Rotation.from_rotvec(share * turn).as_matrix()
         fine = self._fine_tip()
-        position = float(np.clip((frame + offset) * _TIME_UPSAMPLING, 0, len(fine) - 1))
-        below = min(int(position), len(fine) - 2) if len(fine) > 1 else 0
-        weight = position - below
-        tip = fine[below] if len(fine) == 1 else (1 - weight) * fine[below] + weight * fine[below + 1]
-        return rotation, tip
+        position = np.clip((frame + offset) * _TIME_UPSAMPLING, 0, len(fine) - 1)
+        return rotation, np.array([np.interp(position, np.arange(len(fine)), axis) for axis in fine.T])
 
     def _fine_tip(self) -> np.ndarray:
         """(n * _TIME_UPSAMPLING, 3) tip, band-limited between the frames (made once)."""
         if self._tip_fine is None:
-            if len(self.tip) < 2:
-                self._tip_fine = self.tip.copy()
-            else:
-                # About the mean: the filter's DC gain is 1 only to ~1e-3 of the 190 mm working distance.
-                middle = self.tip.mean(axis=0)
-                self._tip_fine = middle + signal.resample_poly(self.tip - middle, _TIME_UPSAMPLING, 1, axis=0,
-                                                               padtype="line")
+            # About the mean: the filter's DC gain is 1 only to ~1e-3 of the 190 mm working distance.
+            middle = self.tip.mean(axis=0)
+            self._tip_fine = middle + signal.resample_poly(self.tip - middle, _TIME_UPSAMPLING, 1, axis=0,
+                                                           padtype="line")
         return self._tip_fine
+
+
+def _dots_on_canvas(camera, Rcw, tcw, inst: _Instrument, rotation: np.ndarray, tip: np.ndarray) -> np.ndarray:
+    """(k, 2) canvas pixels of an instrument's dot centres in the pose (rotation, tip)."""
+    return _to_canvas(camera, (inst.body @ rotation.T + tip) @ Rcw.T + tcw)
 
 
 def _axis_frame(azimuth: np.ndarray, elevation: np.ndarray, roll: np.ndarray) -> np.ndarray:
@@ -1046,7 +1046,7 @@ class Renderer:
             layer = behind.copy()
             rotation, tip = inst.pose_at(frame, offset)
             drawn = self._draw_instrument(layer, camera, Rcw, tcw, inst, rotation, tip)
-            path.append(_to_canvas(camera, (inst.body @ rotation.T + tip) @ Rcw.T + tcw))
+            path.append(_dots_on_canvas(camera, Rcw, tcw, inst, rotation, tip))
             if k == len(offsets) // 2:
                 at_frame = drawn
             canvas += layer
@@ -1064,8 +1064,8 @@ class Renderer:
         exposure = self.scene.exposure
         if exposure <= 0:
             return np.zeros(1)
-        ends = [_to_canvas(camera, (inst.body @ rotation.T + tip) @ Rcw.T + tcw)
-                for rotation, tip in (inst.pose_at(frame, -exposure / 2), inst.pose_at(frame, exposure / 2))]
+        ends = [_dots_on_canvas(camera, Rcw, tcw, inst, *inst.pose_at(frame, offset))
+                for offset in (-exposure / 2, exposure / 2)]
         smear = float(np.nanmax(np.linalg.norm(ends[1] - ends[0], axis=1), initial=0.0))
         count = min(2 * math.ceil(smear / 2), _MAX_EXPOSURE_STEPS) + 1
         return exposure * ((np.arange(count) + 0.5) / count - 0.5)
