@@ -208,9 +208,9 @@ def validate_session(session_dir: str | os.PathLike, defaults: Mapping[str, Any]
     if not problems:
         problems = check_metadata(session, defaults)
     fps_given = isinstance(session, Mapping) and "fps" in merge_defaults(defaults, session)
-    video_problems, video_size = _check_videos(session_dir, fps_given=fps_given)
+    video_problems, video_size, video_fps = _check_videos(session_dir, fps_given=fps_given)
     if not problems and not video_problems:
-        problems.extend(_check_exposure(session_dir, merge_defaults(defaults, session)))
+        problems.extend(_check_exposure(merge_defaults(defaults, session), video_fps))
     return [
         *problems,
         *video_problems,
@@ -228,18 +228,18 @@ def format_problems(session_dir: str | os.PathLike, problems: list[str]) -> str:
     return "\n".join([header, *(f"  - {problem}" for problem in problems)])
 
 
-def _check_exposure(session_dir: Path, session: Mapping[str, Any]) -> list[str]:
+def _check_exposure(session: Mapping[str, Any], video_fps: float) -> list[str]:
     exposure_ms = session.get("exposure_ms")
     if exposure_ms is None:
         return []
-    fps = session.get("fps") or io.video_info(session_dir / VIDEO_NAMES["left"])["fps"]
+    fps = session.get("fps") or video_fps
     if exposure_ms > 1000.0 / fps * (1 + 1e-9):
         return [f"{SESSION_FILE}: key 'exposure_ms' is {exposure_ms:g} ms, longer than a frame interval "
                 f"({1000.0 / fps:g} ms at {fps:g} fps; expected the cameras' exposure time)"]
     return []
 
 
-def _check_videos(session_dir: Path, *, fps_given: bool) -> tuple[list[str], tuple[int, int] | None]:
+def _check_videos(session_dir: Path, *, fps_given: bool) -> tuple[list[str], tuple[int, int] | None, float | None]:
     problems: list[str] = []
     infos: dict[str, dict] = {}
     for side, name in VIDEO_NAMES.items():
@@ -275,7 +275,8 @@ def _check_videos(session_dir: Path, *, fps_given: bool) -> tuple[list[str], tup
             problems.append(f"{rname}: frame rate {right['fps']:g} fps differs from {lname}'s {left['fps']:g} fps "
                             "(expected the same frame rate)")
     size = next(((info["width"], info["height"]) for info in infos.values()), None)
-    return problems, size
+    fps = next((info["fps"] for info in infos.values()), None)
+    return problems, size, fps
 
 
 def _check_calibration(session_dir: Path, video_size: tuple[int, int] | None = None) -> list[str]:
