@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tremor import io
-from tremor.spectrum import (band_problem, band_rms_above_floor, load_covariance, load_trajectory, noise_floor,
+from tremor.spectrum import (band_problem, band_rms_above_floor, load_trajectory, noise_floor,
                              tremor_spectrum, write_spectrum)
 
 KIEL = Path(__file__).resolve().parents[2] / "shared" / "data" / "tremor_kiel_omc_imu"
@@ -239,23 +239,26 @@ def test_kiel_within_0_2_hz_for_17_subjects():
 def test_load_trajectory_csv_tsv_and_h5(tmp_path):
     csv_path = tmp_path / "mocap.csv"
     csv_path.write_text("time, X ,y,z,label\n0,1.0,2.0,3.0,a\n0.01,,2.5,3.5,b\n0.02,NaN,2.0,3.0,c\n0.03,1.5,2.0,3.0,d\n")
-    xyz, fps = load_trajectory(csv_path)
-    assert fps is None and xyz.shape == (4, 3)
-    assert np.isnan(xyz[1:3, 0]).all() and xyz[3].tolist() == [1.5, 2.0, 3.0]
+    table = load_trajectory(csv_path)
+    assert table.fps is None and table.covariance is None and table.exposure_s == 0 and table.xyz.shape == (4, 3)
+    assert np.isnan(table.xyz[1:3, 0]).all() and table.xyz[3].tolist() == [1.5, 2.0, 3.0]
     tsv_path = tmp_path / "mocap.tsv"
     tsv_path.write_text("x\ty\tz\n1\t2\t3\n4\t5\t6\n")
-    assert load_trajectory(tsv_path)[0].tolist() == [[1, 2, 3], [4, 5, 6]]
+    assert load_trajectory(tsv_path).xyz.tolist() == [[1, 2, 3], [4, 5, 6]]
     h5_path = tmp_path / "trajectory.h5"
-    io.write_h5(h5_path, {"xyz": np.arange(12.0).reshape(4, 3)}, session="s", params={}, attrs={"fps": 30.0})
-    xyz, fps = load_trajectory(h5_path)
-    assert fps == 30.0 and xyz[-1].tolist() == [9, 10, 11]
-    assert load_covariance(h5_path) is None and load_covariance(csv_path) is None
+    xyz = np.arange(12.0).reshape(4, 3)
+    io.write_h5(h5_path, {"xyz": xyz}, session="s", params={}, attrs={"fps": 30.0})
+    plain = load_trajectory(h5_path)
+    assert plain.fps == 30.0 and plain.xyz[-1].tolist() == [9, 10, 11]
+    assert plain.covariance is None and plain.exposure_s == 0
     covariance = np.tile(np.eye(3), (4, 1, 1))
-    io.write_h5(h5_path, {"xyz": xyz, "xyz_covariance": covariance}, session="s", params={}, attrs={"fps": 30.0})
-    assert np.array_equal(load_covariance(h5_path), covariance)
+    io.write_h5(h5_path, {"xyz": xyz, "xyz_covariance": covariance}, session="s", params={},
+                attrs={"fps": 30.0, "exposure_ms": 16.0})
+    full = load_trajectory(h5_path)
+    assert np.array_equal(full.covariance, covariance) and full.exposure_s == pytest.approx(0.016)
     io.write_h5(h5_path, {"xyz": xyz, "xyz_covariance": covariance[:, 0]}, session="s", params={}, attrs={"fps": 30.0})
     with pytest.raises(io.InputError, match=r"trajectory.h5: dataset 'xyz_covariance' has shape \(4, 3\), expected"):
-        load_covariance(h5_path)
+        load_trajectory(h5_path)
 
 
 def test_load_trajectory_names_what_is_wrong(tmp_path):

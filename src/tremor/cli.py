@@ -137,17 +137,16 @@ def cmd_detect(args: argparse.Namespace) -> int:
 def cmd_spectrum(args: argparse.Namespace) -> int:
     from tremor import spectrum
 
-    xyz, file_fps = spectrum.load_trajectory(args.trajectory)
-    fps = args.fps or file_fps
+    trajectory = spectrum.load_trajectory(args.trajectory)
+    fps = args.fps or trajectory.fps
     if not fps:
         raise io.InputError(f"{args.trajectory}: no frame rate stored in the file; give --fps HZ")
     band_hz = tuple(args.band or spectrum.DEFAULT_BAND_HZ)
     problem = spectrum.band_problem(fps, band_hz, fps_source=f"{args.trajectory}:", band_source="--band")
     if problem:
         raise io.InputError(problem)
-    exposure_s = (spectrum.load_exposure_s(args.trajectory) if args.exposure_ms is None
-                  else args.exposure_ms / 1000.0)
-    result = spectrum.tremor_spectrum(xyz, fps, band_hz=band_hz, exposure_s=exposure_s)
+    exposure_s = trajectory.exposure_s if args.exposure_ms is None else args.exposure_ms / 1000.0
+    result = spectrum.tremor_spectrum(trajectory.xyz, fps, band_hz=band_hz, exposure_s=exposure_s)
     payload = {
         "peak_freq_hz": result.peak_freq_hz,
         "peak_amplitude_mm": result.peak_amplitude_mm,
@@ -163,9 +162,8 @@ def cmd_spectrum(args: argparse.Namespace) -> int:
         f"peak {result.peak_freq_hz:.2f} Hz, amplitude {result.peak_amplitude_mm:.4f} mm",
         f"band RMS {result.band_rms_mm:.4f} mm",
     ]
-    covariance = spectrum.load_covariance(args.trajectory)
-    if covariance is not None and not result.insufficient:
-        payload["noise_floor_mm"] = spectrum.noise_floor(covariance, fps, band_hz=band_hz, exposure_s=exposure_s)
+    if trajectory.covariance is not None and not result.insufficient:
+        payload["noise_floor_mm"] = spectrum.noise_floor(trajectory.covariance, fps, band_hz=band_hz, exposure_s=exposure_s)
         lines.append(f"noise floor {payload['noise_floor_mm']:.4f} mm (the band RMS of the measurement's own noise)")
         payload["band_rms_above_floor_mm"] = spectrum.band_rms_above_floor(result.band_rms_mm, payload["noise_floor_mm"])
         lines.append(f"band RMS less the floor {payload['band_rms_above_floor_mm']:.4f} mm (in power: the tremor's own)")

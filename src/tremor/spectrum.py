@@ -36,7 +36,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import h5py
 import numpy as np
@@ -120,74 +120,76 @@ class SpectrumResult:
     exposure_s: float = 0.0
 
 
-def load_trajectory(path: str | os.PathLike) -> tuple[np.ndarray, float | None]:
+class TrajectoryFile(NamedTuple):
+    """A trajectory as read from a file.
+
+    Attributes
+    ----------
+    xyz : (n, 3) ndarray
+        Positions, mm, NaN in gaps.
+    fps : float or None
+        The file's sampling rate where it records one.
+    covariance : (n, 3, 3) ndarray or None
+        trajectory.h5's ``xyz_covariance``, mm^2; None where the file has none
+        (CSV, older files).
+    exposure_s : float
+        trajectory.h5's camera exposure (attribute ``exposure_ms``), s; 0 where
+        the file records none.
+    """
+
+    xyz: np.ndarray
+    fps: float | None
+    covariance: np.ndarray | None = None
+    exposure_s: float = 0.0
+
+
+def load_trajectory(path: str | os.PathLike) -> TrajectoryFile:
     """Read a 3D trajectory from a trajectory.h5 or a CSV/TSV file.
 
     Parameters
     ----------
     path : path-like
-        ``.h5``/``.hdf5``: dataset ``xyz`` (n, 3) mm, optional attribute
-        ``fps``. Otherwise a delimited text file (comma, tab or semicolon)
-        whose header row names columns ``x``, ``y``, ``z`` (any case, other
-        columns ignored), one row per sample in mm; empty or NaN cells are
-        gaps.
+        ``.h5``/``.hdf5``: dataset ``xyz`` (n, 3) mm, optional attributes
+        ``fps`` and ``exposure_ms``, optional dataset ``xyz_covariance``
+        (n, 3, 3) mm^2. Otherwise a delimited text file (comma, tab or
+        semicolon) whose header row names columns ``x``, ``y``, ``z`` (any
+        case, other columns ignored), one row per sample in mm; empty or NaN
+        cells are gaps.
 
     Returns
     -------
-    xyz : (n, 3) ndarray
-        Positions, mm, NaN in gaps.
-    fps : float or None
-        The file's sampling rate where it records one.
+    TrajectoryFile
 
     Raises
     ------
     io.InputError
-        When the file is missing or unreadable, or the columns or dataset
-        are not there.
+        When the file is missing or unreadable, or the columns or datasets
+        are not there or not of their shapes.
     """
     path = Path(path)
     if not path.is_file():
         raise io.InputError(f"{path}: file not found")
     if path.suffix.lower() in (".h5", ".hdf5"):
         return _load_h5(path)
-    return _load_table(path), None
+    return TrajectoryFile(_load_table(path), None)
 
 
-def _load_h5(path: Path) -> tuple[np.ndarray, float | None]:
+def _load_h5(path: Path) -> TrajectoryFile:
     try:
         with h5py.File(path, "r") as h5:
             if "xyz" not in h5:
                 raise io.InputError(f"{path}: no dataset 'xyz' (expected the (n, 3) trajectory in mm)")
             xyz = np.asarray(h5["xyz"][()], dtype=float)
             fps = h5.attrs.get("fps")
+            exposure_s = float(h5.attrs.get("exposure_ms", 0.0)) / 1000.0
+            covariance = (np.asarray(h5["xyz_covariance"][()], dtype=float) if "xyz_covariance" in h5 else None)
     except OSError as error:
         raise io.InputError(f"{path}: cannot read this file as HDF5 ({error})") from None
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise io.InputError(f"{path}: dataset 'xyz' has shape {xyz.shape}, expected (n, 3)")
-    return xyz, None if fps is None else float(fps)
-
-
-def load_exposure_s(path: str | os.PathLike) -> float:
-    """trajectory.h5's camera exposure (attribute ``exposure_ms``) in s; 0 where the file records none."""
-    path = Path(path)
-    if path.suffix.lower() not in (".h5", ".hdf5"):
-        return 0.0
-    with h5py.File(path, "r") as h5:
-        return float(h5.attrs.get("exposure_ms", 0.0)) / 1000.0
-
-
-def load_covariance(path: str | os.PathLike) -> np.ndarray | None:
-    """trajectory.h5's ``xyz_covariance`` (n, 3, 3) mm^2, or None where the file has none (CSV, older files)."""
-    path = Path(path)
-    if path.suffix.lower() not in (".h5", ".hdf5"):
-        return None
-    with h5py.File(path, "r") as h5:
-        if "xyz_covariance" not in h5:
-            return None
-        covariance = np.asarray(h5["xyz_covariance"][()], dtype=float)
-    if covariance.ndim != 3 or covariance.shape[1:] != (3, 3):
+    if covariance is not None and (covariance.ndim != 3 or covariance.shape[1:] != (3, 3)):
         raise io.InputError(f"{path}: dataset 'xyz_covariance' has shape {covariance.shape}, expected (n, 3, 3)")
-    return covariance
+    return TrajectoryFile(xyz, None if fps is None else float(fps), covariance, exposure_s)
 
 
 def _load_table(path: Path) -> np.ndarray:
