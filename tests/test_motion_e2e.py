@@ -104,8 +104,9 @@ def static_session(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def blurred_session(tmp_path_factory):
-    """The instrument filmed at a 1/60 s exposure: its moving dots smear (3-7 px per frame at its fastest)."""
-    return _tracked(tmp_path_factory, "blurred", exposure=EXPOSURE)
+    """Filmed at a 1/60 s exposure: the moving dots smear (3-7 px per frame at their fastest), the whole view while
+    a 1 mm bump shakes the microscope."""
+    return _tracked(tmp_path_factory, "blurred", exposure=EXPOSURE, bump_mm=(1.0, 1.0))
 
 
 @pytest.fixture(scope="module")
@@ -230,6 +231,21 @@ def test_a_blurred_instrument_is_tracked_and_its_tremor_read_with_the_exposure_d
     assert tracked[needed].mean() >= 0.95
     assert abs(corrected - true) <= 0.1 * true
     assert corrected > seen
+
+
+def test_motion_compensation_holds_while_a_bump_smears_the_background(blurred_session):
+    truth, T = blurred_session["truth"], blurred_session["motion"]["T_to_first"]
+    px = truth["background_px_left"]
+    # The background's smear over the exposure: its motion per frame (central difference) times the exposure.
+    smear = EXPOSURE * np.nanmax(np.linalg.norm(px[2:] - px[:-2], axis=2) / 2, axis=1)
+    blurred = 1 + np.flatnonzero(smear > 1.0)
+    position, angle = _working_area_errors(truth, T)
+    print(f"\nbackground smeared up to {smear.max():.1f} px, > 1 px in frames {blurred.tolist()}: T error there "
+          f"{position[blurred].max():.4f} mm at most, {np.median(position):.4f} mm median over all frames "
+          f"(rotation {np.median(angle):.4f} deg)")
+    assert len(blurred) >= 2
+    assert np.median(position) <= 0.03 and np.median(angle) <= 0.05
+    assert position[blurred].max() <= 0.03
 
 
 def test_no_point_of_the_second_instrument_is_matched(session):

@@ -252,12 +252,13 @@ def test_static_tool_and_known_moves():
 # ----------------------------------------------------------------------------- motion blur
 
 
-def _green_blobs(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Greenness (how far green exceeds red and blue) of a noise-free render, and its blobs' labels."""
-    b, g, r = (image[..., c].astype(float) for c in range(3))
-    green = np.clip(g - np.maximum(b, r) - 3, 0, None)
-    _, labels = cv2.connectedComponents((green > 0).astype(np.uint8))
-    return green, labels
+def _colour_blobs(image: np.ndarray, channel: int) -> tuple[np.ndarray, np.ndarray]:
+    """How far one BGR channel (0 blue, 1 green) exceeds the other two in a noise-free render; its blobs' labels."""
+    planes = [image[..., c].astype(float) for c in range(3)]
+    others = np.maximum(*[p for c, p in enumerate(planes) if c != channel])
+    excess = np.clip(planes[channel] - others - 3, 0, None)
+    _, labels = cv2.connectedComponents((excess > 0).astype(np.uint8))
+    return excess, labels
 
 
 def _spread(weights: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, float]:
@@ -288,7 +289,7 @@ def test_motion_blur_smears_a_moving_dot_along_its_path_about_its_true_centre():
             direction = motion[k] / np.linalg.norm(motion[k])
             spreads, centres = [], []
             for name in ("sharp", "blurred"):
-                green, labels = _green_blobs(result[name]["image"])
+                green, labels = _colour_blobs(result[name]["image"], 1)
                 label = labels[int(round(centre[1])), int(round(centre[0]))]
                 assert label > 0, (frame, k, name)
                 c, spread = _spread(np.where(labels == label, green, 0), direction)
@@ -309,10 +310,67 @@ def test_motion_blur_smears_a_moving_dot_along_its_path_about_its_true_centre():
     assert np.median(truth_moved) < 0.02, truth_moved
 
 
-def test_a_motionless_instrument_is_sharp_at_any_exposure():
-    images = [simulate.Renderer(simulate.scene_for("manual", SEED, n_frames=4, static_tool=True, exposure=e))
-              .render(2, "right")["image"] for e in (0.0, 1.0)]
+def test_a_motionless_instrument_under_a_still_microscope_is_sharp_at_any_exposure():
+    images = [simulate.Renderer(simulate.scene_for("manual", SEED, n_frames=60, static_tool=True, n_bumps=0,
+                                                   exposure=e)).render(30, "right")["image"] for e in (0.0, 1.0)]
     np.testing.assert_array_equal(images[0], images[1])
+
+
+def test_a_bump_smears_the_background_about_its_mean_position_over_the_exposure():
+    options = dict(n_frames=N_FRAMES, noise_sigma=0.0, flicker=0.0, n_bumps=1, bump_mm=(1.0, 1.0))
+    sharp, blurred = (simulate.Renderer(simulate.scene_for("manual", SEED, exposure=e, **options)) for e in (0.0, 1.0))
+    markers = sharp.holder["markers"]
+
+    def projected(frame, offset=0.0):
+        Rcw, tcw = sharp.pose(frame, "left", offset)
+        return sharp.rig.project(markers @ Rcw.T + tcw, "left")
+
+    motion = np.array([(projected(f + 1) - projected(f - 1)) / 2 for f in range(1, N_FRAMES - 1)])
+    fastest = 1 + np.argsort(-np.median(np.linalg.norm(motion, axis=2), axis=1))[:3]
+    ratios, centre_errors, truth_errors, smears = [], [], [], []
+    for frame in fastest:
+        result = {name: r.render(frame, "left") for name, r in (("sharp", sharp), ("blurred", blurred))}
+        path = np.array([projected(frame, o) for o in (np.arange(33) + 0.5) / 33 - 0.5])  # the open shutter's
+        regions = _blob_regions(result["blurred"]["image"], result["sharp"]["background_blob"])  # the larger
+        areas = np.array([np.count_nonzero(region) for region in regions])
+        for k in np.flatnonzero((result["sharp"]["background_visible"] > 0.99)
+                                & (np.abs(areas / np.median(areas) - 1) < 0.3)):  # not merged with another blob
+            direction = path[-1, k] - path[0, k]
+            smears.append(np.linalg.norm(direction))
+            direction /= smears[-1]
+            (sharp_centre, sharp_spread), (blurred_centre, blurred_spread) = (
+                _spread(_darkness(result[name]["image"], regions[k]), direction) for name in ("sharp", "blurred"))
+            # The shutter averages the marker over its path: the blob's variance along it grows by the path's.
+            ratios.append((blurred_spread ** 2 - sharp_spread ** 2) / np.var(path[:, k] @ direction))
+            shift = path[:, k].mean(0) - path[len(path) // 2, k]
+            centre_errors.append(np.linalg.norm(blurred_centre - sharp_centre - shift))
+            truth_errors.append(np.linalg.norm(result["blurred"]["background_blob"][k]
+                                               - result["sharp"]["background_blob"][k] - shift))
+    print(f"\n{len(ratios)} markers smeared {min(smears):.1f}-{max(smears):.1f} px: variance ratio median "
+          f"{np.median(ratios):.2f} ({min(ratios):.2f}-{max(ratios):.2f}), centres {min(centre_errors):.3f}-{max(centre_errors):.3f} px from "
+          f"the path's mean, the truth's {min(truth_errors):.3f}-{max(truth_errors):.3f} px")
+    assert len(ratios) >= 30
+    assert abs(np.median(ratios) - 1) < 0.1 and np.all(np.abs(np.array(ratios) - 1) < 0.3), ratios
+    assert np.median(centre_errors) < 0.03 and max(centre_errors) < 0.08, centre_errors
+    assert max(truth_errors) < 0.03, truth_errors
+
+
+def _blob_regions(image: np.ndarray, centres: np.ndarray, grow: int = 5) -> list[np.ndarray]:
+    """Per centre (k, 2) the blue blob under it in a noise-free render, grown by ``grow`` px (all False if none)."""
+    _, labels = _colour_blobs(image, 0)
+    regions = []
+    for x, y in centres:
+        label = labels[int(round(y)), int(round(x))] if np.isfinite(x) else 0
+        grown = cv2.dilate((labels == label).astype(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)) > 0
+        regions.append(grown if label else np.zeros(labels.shape, bool))
+    return regions
+
+
+def _darkness(image: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """How much darker in red than the grey around it each pixel of ``region`` is: linear in a marker's cover."""
+    red = image[..., 2].astype(float)
+    ring = (cv2.dilate(region.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0) & ~region
+    return np.where(region, np.clip(np.median(red[ring]) - red, 0, None), 0.0)
 
 
 def test_exposure_averages_a_sinusoidal_tremor_by_its_sinc():
@@ -328,9 +386,8 @@ def test_exposure_averages_a_sinusoidal_tremor_by_its_sinc():
     assert ratio == pytest.approx(np.sinc(scene.tremor_freq_hz * 0.5 / scene.fps), abs=0.01)
     # The poses a frame is drawn at average a motion as the open shutter does, however few they are.
     renderer = simulate.Renderer(scene)
-    camera = renderer.cameras["left"]
     for frame in range(0, 300, 7):
-        offsets = renderer._exposure_offsets(camera, *renderer.pose(frame, "left"), instrument, frame)
+        offsets, _ = renderer._exposure_offsets(frame, "left")
         assert len(offsets) % 2 == 1 and offsets[len(offsets) // 2] == pytest.approx(0.0, abs=1e-12)
         for freq_hz in (5.0, 10.0, 14.0):
             drawn = np.cos(2 * np.pi * freq_hz * offsets / scene.fps).mean()

@@ -4,9 +4,10 @@ A session folder (CONTRACT.md section 1) is rendered from a physical scene: a
 converging stereo pair with distortion looking down at tissue, a rigid,
 non-coplanar U-shaped holder with blue markers, and an instrument with green
 painted dots that moves (intentional motion plus tremor) while the microscope
-drifts and gets bumped. With an ``exposure`` the moving instruments smear
-over it (motion blur; session.yaml then gives ``exposure_ms``, as a lab's
-camera settings would), the truth being their pose at the frame's time. The
+drifts and gets bumped. With an ``exposure`` the moving instruments, and the
+whole view while the microscope is bumped or moved, smear over it (motion
+blur; session.yaml then gives ``exposure_ms``, as a lab's camera settings
+would), the truth being the poses at the frame's time. The
 truth file ``<session>.truth.h5`` is written beside the folder
 (docs/architecture.md, "The simulator writes...").
 
@@ -22,7 +23,7 @@ with the same coefficients, so images and truth agree.
 Besides the datasets of docs/architecture.md the truth file holds:
 ``P_left``, ``P_right``; ``background_blob_px_*``, ``tool_blob_px_*``
 (centroid of the visible part of each blob, image px, NaN where unseen: what a
-perfect detector finds, averaged over the exposure for a moving dot; a dot
+perfect detector finds, averaged over the exposure for a moving blob; a dot
 wrapped round the thin shaft and seen obliquely has its blob centre up to
 ~1.5 px off the projection of its point);
 ``tool_facing_*`` (cosine between a dot's normal and the direction to the
@@ -131,8 +132,10 @@ class Scene:
         Duration of each move of the known-motion scenario.
     exposure : float
         Fraction of the frame interval the shutter is open: the instruments
-        smear along their motion over it (motion blur; 0 renders them sharp).
-        The truth is the pose at the middle of the exposure, the frame's time.
+        smear along their motion over it, and the whole view along the
+        microscope's where that smears it by more than half a pixel (a bump,
+        a known move; motion blur; 0 renders all sharp). The truth is the
+        pose at the middle of the exposure, the frame's time.
     noise_sigma, blur_sigma_px, vignetting, flicker, flicker_freq_hz : float
         Sensor noise (fraction of full scale), defocus blur (px at 640 wide),
         corner darkening fraction, illumination flicker (relative amplitude)
@@ -633,21 +636,38 @@ def microscope_motion(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     move_direction : (3,) ndarray
         Unit direction of the known moves (zeros otherwise).
     """
+    n = scene.n_frames
+    known = np.full(n, np.nan)
+    move_direction = np.zeros(3)
+    if scene.microscope_moves_mm:
+        move_direction = _move_direction(scene)
+        for distance, first, last in _holds(scene):
+            known[first:last] = distance
+    return microscope_pose(scene, np.arange(n)), known, move_direction
+
+
+def microscope_pose(scene: Scene, frames: np.ndarray) -> np.ndarray:
+    """(m, 4, 4) pose of the left camera in frame 0's at (fractional) frame times ``frames`` (m,).
+
+    Drift, bumps and known moves are smooth functions of time, so that a frame's exposure can be drawn
+    at the microscope's poses while the shutter is open.
+    """
     rng = np.random.default_rng([scene.seed, 4])
     n, fps = scene.n_frames, scene.fps
-    t = np.arange(n) / fps
-    translation = np.zeros((n, 3))
-    rotvec = np.zeros((n, 3))
+    frames = np.asarray(frames, float)
+    t, t_end = frames / fps, (n - 1) / fps
+    translation = np.zeros((len(frames), 3))
+    rotvec = np.zeros((len(frames), 3))
     direction = rng.normal(size=3) * [1, 1, 0.3]
     direction /= np.linalg.norm(direction)
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
     translation += scene.drift_translation_mm * (t / 10.0)[:, None] * direction
-    wander = _smooth_random(rng, t, 0.3) * t / max(t[-1], 1e-9)
+    wander = _smooth_random(rng, t, 0.3) * t / max(t_end, 1e-9)
     translation += 0.1 * scene.drift_translation_mm * np.outer(wander, [1, 1, 0.3])
     rotvec += math.radians(scene.drift_rotation_deg) * (t / 10.0)[:, None] * axis
     for _ in range(scene.n_bumps):
-        start = rng.uniform(0.15, 0.85) * t[-1] if n > 1 else 0.0
+        start = rng.uniform(0.15, 0.85) * t_end if n > 1 else 0.0
         step = rng.normal(size=3) * [1, 1, 0.3]
         step *= rng.uniform(*scene.bump_mm) / np.linalg.norm(step)
         dt = np.clip(t - start, 0, None)
@@ -655,29 +675,40 @@ def microscope_motion(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         profile = np.where(t > start, 1.0 - ringing, 0.0)
         translation += profile[:, None] * step
         rotvec += profile[:, None] * rng.normal(size=3) * math.radians(0.03)
-    known = np.full(n, np.nan)
-    move_direction = np.zeros(3)
     if scene.microscope_moves_mm:
-        distances = np.asarray(scene.microscope_moves_mm, float)
-        move_direction = _move_direction(scene)
-        n_moves = len(distances)
-        move_frames = max(int(round(scene.move_duration_s * fps)), 1)
-        hold_frames = max((n - n_moves * move_frames) // (n_moves + 1), 1)
-        level = np.zeros(n)
-        previous, cursor = 0.0, hold_frames
-        for d in distances:
-            ramp = np.arange(n) - cursor
-            smooth = np.clip(ramp / move_frames, 0, 1)
+        level = np.zeros(len(frames))
+        previous, cursor = 0.0, _hold_frames(scene)
+        move_frames = _move_frames(scene)
+        for d in scene.microscope_moves_mm:
+            smooth = np.clip((frames - cursor) / move_frames, 0, 1)
             level += (d - previous) * (3 * smooth ** 2 - 2 * smooth ** 3)
-            known[(ramp >= move_frames) & (ramp < move_frames + hold_frames)] = d
-            previous, cursor = d, cursor + move_frames + hold_frames
-        known[:hold_frames] = 0.0
-        known[cursor - hold_frames:] = previous if n_moves else 0.0
-        translation += level[:, None] * move_direction
-    T = np.tile(np.eye(4), (n, 1, 1))
+            previous, cursor = d, cursor + move_frames + _hold_frames(scene)
+        translation += level[:, None] * _move_direction(scene)
+    T = np.tile(np.eye(4), (len(frames), 1, 1))
     T[:, :3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
     T[:, :3, 3] = translation
-    return T, known, move_direction
+    return T
+
+
+def _move_frames(scene: Scene) -> int:
+    return max(int(round(scene.move_duration_s * scene.fps)), 1)
+
+
+def _hold_frames(scene: Scene) -> int:
+    n_moves = len(scene.microscope_moves_mm)
+    return max((scene.n_frames - n_moves * _move_frames(scene)) // (n_moves + 1), 1)
+
+
+def _holds(scene: Scene) -> list[tuple[float, int, int]]:
+    """The known-motion scenario's holds: (distance from frame 0 mm, first frame, end frame)."""
+    hold, move = _hold_frames(scene), _move_frames(scene)
+    holds, cursor = [(0.0, 0, hold)], hold
+    for d in scene.microscope_moves_mm:
+        holds.append((float(d), cursor + move, cursor + move + hold))
+        cursor += move + hold
+    last_distance, _, _ = holds[-1]
+    holds.append((last_distance, cursor - hold, scene.n_frames))
+    return holds
 
 
 def _move_direction(scene: Scene) -> np.ndarray:
@@ -895,9 +926,10 @@ class Renderer:
         """The session's sensor-noise stream (the videos draw left, right, left, ... from it)."""
         return np.random.default_rng([self.scene.seed, 11])
 
-    def pose(self, frame: int, side: str) -> tuple[np.ndarray, np.ndarray]:
-        """(R, t) taking world points into this frame's camera coordinates."""
-        inverse = np.linalg.inv(self.T_to_first[frame])
+    def pose(self, frame: int, side: str, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(R, t) taking world points into the camera's coordinates at ``frame + offset`` (frames)."""
+        T = self.T_to_first[frame] if offset == 0.0 else microscope_pose(self.scene, [frame + offset])[0]
+        inverse = np.linalg.inv(T)
         camera = self.cameras[side]
         return camera.R @ inverse[:3, :3], camera.R @ inverse[:3, 3] + camera.t
 
@@ -928,9 +960,60 @@ class Renderer:
             and ``tool_coverage`` lists of (H, W) float32 maps.
         """
         scene, camera = self.scene, self.cameras[side]
+        offsets, microscope_moves = self._exposure_offsets(frame, side)
+        middle, order = len(offsets) // 2, self._depth_order(frame, side)
+        canvas, still, background_path, dot_paths = None, None, [], []
+        for k, offset in enumerate(offsets):
+            camera_offset = offset if microscope_moves else 0.0
+            Rcw, tcw = self.pose(frame, side, camera_offset)
+            if still is None or microscope_moves:
+                still = self._draw_still_scene(camera, Rcw, tcw, frame, camera_offset)
+            layer = still[0].copy() if len(offsets) > 1 else still[0]
+            drawn = self._draw_instruments(layer, camera, Rcw, tcw, order, frame, offset)
+            background_path.append(_to_canvas(camera, self.holder["markers"] @ Rcw.T + tcw))
+            dot_paths.append([_dots_on_canvas(camera, Rcw, tcw, inst, *inst.pose_at(frame, offset))
+                              for inst in self.instruments])
+            if k == middle:
+                bg_patches, (alphas, dots) = still[1], drawn
+            canvas = layer if canvas is None else canvas + layer
+        canvas *= np.float32(1 / len(offsets))
+        # The truth's blob centres are the exposure's mean: on a curved path (a tremor, a bump's ringing)
+        # not the position at the frame's time.
+        background_smear = np.mean(background_path, axis=0) - background_path[middle]
+        dot_smear = [np.mean(path, axis=0) - path[middle] for path in zip(*dot_paths)]
+        occluder = np.zeros((camera.canvas_size[1], camera.canvas_size[0]), np.float32)
+        after = {}
+        for j in order[::-1]:
+            after[j] = occluder.copy()
+            if alphas[j] is not None:
+                x0, y0, a = alphas[j]
+                region = occluder[y0:y0 + a.shape[0], x0:x0 + a.shape[1]]
+                region += a * (1 - region)
+        result = {"image": _finish(camera, canvas, self.gain[frame], scene, rng)}
+        result["background_visible"], result["background_blob"], bg_cov = self._visible(
+            camera, bg_patches, [1.0] * len(bg_patches), occluder, coverage, background_smear)
+        result["tool_visible"], result["tool_blob"], result["tool_facing"], tool_cov = [], [], [], []
+        for j in range(len(self.instruments)):
+            patches, fronts, facing = dots[j]
+            visible, blob, cov = self._visible(camera, patches, fronts, after[j], coverage, dot_smear[j])
+            result["tool_visible"].append(visible)
+            result["tool_blob"].append(blob)
+            result["tool_facing"].append(facing)
+            tool_cov.append(cov)
+        if coverage:
+            result["background_coverage"] = bg_cov
+            result["tool_coverage"] = tool_cov
+        return result
+
+    def _depth_order(self, frame: int, side: str) -> np.ndarray:
+        """Instrument indices, farthest from the camera first."""
         Rcw, tcw = self.pose(frame, side)
-        size = camera.canvas_size
-        centre_world = -Rcw.T @ tcw
+        depth = [float((m[frame] @ Rcw.T + tcw)[:, 2].mean()) for m in self.instrument_markers]
+        return np.argsort(depth)[::-1]
+
+    def _draw_still_scene(self, camera, Rcw, tcw, frame: int, offset: float):
+        """The canvas (H, W, 3) float32 of tissue, holder, background markers and shadows; the markers' patches."""
+        scene, size = self.scene, camera.canvas_size
         tissue = self.tissue
         H = _plane_homography(camera, Rcw, tcw, tissue["origin"], tissue["u"], tissue["v"], tissue["texel_mm"],
                               (self.texture.shape[1] / 2, self.texture.shape[0] / 2))
@@ -941,46 +1024,27 @@ class Renderer:
             cast = self._onto_tissue(box[:4])
             self._draw_shadow(shadow, _to_canvas(camera, cast @ Rcw.T + tcw))
         _shade(canvas, shadow, scene.shadow_strength, 4.0 * size[0] / 640)
+        centre_world = -Rcw.T @ tcw
         self._draw_holder(canvas, camera, Rcw, tcw, centre_world)
         bg_patches = self._draw_background_markers(canvas, camera, Rcw, tcw, centre_world)
         shadow[:] = 0
         for inst in self.instruments:
-            axis = inst.rotation[frame][:, 0]
-            ends = np.array([inst.tip[frame], inst.tip[frame] + inst.length * axis])
+            rotation, tip = inst.pose_at(frame, offset)
+            ends = np.array([tip, tip + inst.length * rotation[:, 0]])
             cast = _to_canvas(camera, self._onto_tissue(ends) @ Rcw.T + tcw)
             width = 2.6 * inst.radius * camera.K_canvas[0, 0] / scene.working_distance_mm / _SHADOW_SCALE
             ends = np.round((cast + 0.5) / _SHADOW_SCALE * 16).astype(int)
             cv2.line(shadow, tuple(ends[0]), tuple(ends[1]), 1.0, max(int(round(width)), 1), cv2.LINE_AA, 4)
         _shade(canvas, shadow, scene.shadow_strength, 3.0 * size[0] / 640)
-        depth = [float((m[frame] @ Rcw.T + tcw)[:, 2].mean()) for m in self.instrument_markers]
-        order = np.argsort(depth)[::-1]
-        alphas, dots, smear = {}, {}, {}
+        return canvas, bg_patches
+
+    def _draw_instruments(self, canvas, camera, Rcw, tcw, order, frame: int, offset: float) -> tuple[dict, dict]:
+        """Draw the instruments in ``order`` (farthest first) at ``frame + offset``; their alphas and dots."""
+        alphas, dots = {}, {}
         for j in order:
-            alphas[j], dots[j], smear[j] = self._draw_moving_instrument(canvas, camera, Rcw, tcw,
-                                                                        self.instruments[j], frame)
-        occluder = np.zeros((size[1], size[0]), np.float32)
-        after = {}
-        for j in order[::-1]:
-            after[j] = occluder.copy()
-            if alphas[j] is not None:
-                x0, y0, a = alphas[j]
-                region = occluder[y0:y0 + a.shape[0], x0:x0 + a.shape[1]]
-                region += a * (1 - region)
-        result = {"image": _finish(camera, canvas, self.gain[frame], scene, rng)}
-        result["background_visible"], result["background_blob"], bg_cov = self._visible(
-            camera, bg_patches, [1.0] * len(bg_patches), occluder, coverage)
-        result["tool_visible"], result["tool_blob"], result["tool_facing"], tool_cov = [], [], [], []
-        for j in range(len(self.instruments)):
-            patches, fronts, facing = dots[j]
-            visible, blob, cov = self._visible(camera, patches, fronts, after[j], coverage, smear[j])
-            result["tool_visible"].append(visible)
-            result["tool_blob"].append(blob)
-            result["tool_facing"].append(facing)
-            tool_cov.append(cov)
-        if coverage:
-            result["background_coverage"] = bg_cov
-            result["tool_coverage"] = tool_cov
-        return result
+            inst = self.instruments[j]
+            alphas[j], dots[j] = self._draw_instrument(canvas, camera, Rcw, tcw, inst, *inst.pose_at(frame, offset))
+        return alphas, dots
 
     def _onto_tissue(self, points: np.ndarray) -> np.ndarray:
         normal, origin = self.tissue["normal"], self.tissue["origin"]
@@ -1029,46 +1093,33 @@ class Renderer:
             region += a * colour
         return patches
 
-    def _draw_moving_instrument(self, canvas, camera, Rcw, tcw, inst: _Instrument, frame: int):
-        """Draw an instrument smeared over the exposure.
+    def _exposure_offsets(self, frame: int, side: str) -> tuple[np.ndarray, bool]:
+        """Sub-frame times (frames) to draw at, and whether the microscope moves over the exposure.
 
-        Returns its alpha and dots at the frame's own time, and (k, 2) how far, canvas px, each dot's mean
-        position over the exposure lies from that (on a curved path, e.g. a tremor's, it is not the middle).
-        """
-        offsets = self._exposure_offsets(camera, Rcw, tcw, inst, frame)
-        if len(offsets) == 1:
-            return (*self._draw_instrument(canvas, camera, Rcw, tcw, inst, *inst.pose_at(frame)),
-                    np.zeros((len(inst.body), 2)))
-        behind = canvas.copy()
-        canvas[:] = 0
-        path = []
-        for k, offset in enumerate(offsets):
-            layer = behind.copy()
-            rotation, tip = inst.pose_at(frame, offset)
-            drawn = self._draw_instrument(layer, camera, Rcw, tcw, inst, rotation, tip)
-            path.append(_dots_on_canvas(camera, Rcw, tcw, inst, rotation, tip))
-            if k == len(offsets) // 2:
-                at_frame = drawn
-            canvas += layer
-        canvas *= np.float32(1 / len(offsets))
-        path = np.array(path)
-        return (*at_frame, path.mean(axis=0) - path[len(offsets) // 2])
-
-    def _exposure_offsets(self, camera, Rcw, tcw, inst: _Instrument, frame: int) -> np.ndarray:
-        """Sub-frame times (frames) to draw at: an odd number, about one canvas pixel of the dots' smear apart.
-
-        Each stands for an equal share of the exposure, at its middle: samples at both ends of the exposure,
-        equally weighted, would weigh its ends twice (a 10 Hz motion at a 1/60 s exposure reads 0.91 of itself
-        from three such samples instead of the shutter's 0.955).
+        An odd number of times, about one canvas pixel of the fastest smear (a dot's or a background
+        marker's) apart. Each stands for an equal share of the exposure, at its middle: samples at both ends
+        of the exposure, equally weighted, would weigh its ends twice (a 10 Hz motion at a 1/60 s exposure
+        reads 0.91 of itself from three such samples instead of the shutter's 0.955). The still scene is
+        drawn again at each time only where the microscope smears it by more than half a canvas pixel (a
+        bump, a known move): less adds under a twentieth of the defocus blur's variance.
         """
         exposure = self.scene.exposure
         if exposure <= 0:
-            return np.zeros(1)
-        ends = [_dots_on_canvas(camera, Rcw, tcw, inst, *inst.pose_at(frame, offset))
-                for offset in (-exposure / 2, exposure / 2)]
-        smear = float(np.nanmax(np.linalg.norm(ends[1] - ends[0], axis=1), initial=0.0))
-        count = min(2 * math.ceil(smear / 2), _MAX_EXPOSURE_STEPS) + 1
-        return exposure * ((np.arange(count) + 0.5) / count - 0.5)
+            return np.zeros(1), False
+        camera, ends = self.cameras[side], (-exposure / 2, exposure / 2)
+        poses = [self.pose(frame, side, offset) for offset in ends]
+        background = [_to_canvas(camera, self.holder["markers"] @ Rcw.T + tcw) for Rcw, tcw in poses]
+        smear = float(np.max(np.linalg.norm(background[1] - background[0], axis=1)))
+        microscope_moves = smear > 0.5
+        if not microscope_moves:
+            poses, smear = [self.pose(frame, side)] * 2, 0.0
+        for inst in self.instruments:
+            dots = [_dots_on_canvas(camera, Rcw, tcw, inst, *inst.pose_at(frame, offset))
+                    for (Rcw, tcw), offset in zip(poses, ends)]
+            smear = max(smear, float(np.nanmax(np.linalg.norm(dots[1] - dots[0], axis=1), initial=0.0)))
+        # A hundredth of a pixel is no smear (rounding between the interpolated poses of a motionless body).
+        count = min(2 * math.ceil(max(smear - 0.01, 0.0) / 2), _MAX_EXPOSURE_STEPS) + 1
+        return exposure * ((np.arange(count) + 0.5) / count - 0.5), microscope_moves
 
     def _draw_instrument(self, canvas, camera, Rcw, tcw, inst: _Instrument, rotation: np.ndarray, tip: np.ndarray):
         axis_c = Rcw @ rotation[:, 0]
