@@ -8,7 +8,7 @@ from scipy.signal import butter, sosfiltfilt
 from scipy.spatial.transform import Rotation
 
 from test_bundle import WORKING_POINT, background_scene, triangulate
-from tremor import bundle, io, tool
+from tremor import bundle, io, tool, tool_poses
 from tremor.rigid import apply, fit_rigid
 
 FPS = 30.0
@@ -430,7 +430,7 @@ def test_roll_is_not_held_to_the_warm_start(moving):
     # With three or more dots the pixels give the roll; a prior towards a warm start fitted in 3D (its roll
     # several degrees off) put that error into the whole set's centroid (y band RMS 0.0046 mm here, 0.0026 without).
     body, poses, warm, px_left, px_right, frame, marker = shaft_scene(moving["rig"])
-    refined = tool.refine_poses(body, warm, moving["rig"], px_left, px_right, frame, marker)
+    refined = tool_poses.refine_poses(body, warm, moving["rig"], px_left, px_right, frame, marker)
     assert np.isfinite(refined).all()
     error = _band_rms_per_axis(refined[:, :3, 3] - poses[:, :3, 3], n=len(poses))
     print(f"\ncentroid of dots nearly on the shaft's line, 4-12 Hz band RMS error per axis {np.round(error, 4)} mm")
@@ -446,7 +446,7 @@ def test_a_pair_takes_its_roll_from_the_frames_around(moving):
     body, poses, warm, px_left, px_right, frame, marker = shaft_scene(moving["rig"], subsets=PAIRS_BETWEEN, every=5)
     errors = {}
     for smoothness in (None, 0.3):
-        refined = tool.refine_poses(body, warm, moving["rig"], px_left, px_right, frame, marker,
+        refined = tool_poses.refine_poses(body, warm, moving["rig"], px_left, px_right, frame, marker,
                                     turn_smoothness_deg=smoothness)
         assert np.isfinite(refined).all()
         errors[smoothness] = _band_rms_per_axis(refined[:, :3, 3] - poses[:, :3, 3], n=len(poses))
@@ -465,7 +465,7 @@ def test_inverse_diagonal_blocks_match_the_dense_inverse():
     matrix = band @ band.T + sparse.diags(rng.uniform(0.5, 2.0, n * block))
     dense = np.linalg.inv(matrix.toarray())
     expected = np.stack([dense[i:i + block, i:i + block] for i in range(0, n * block, block)])
-    assert np.allclose(tool._inverse_diagonal_blocks(matrix.tocsr(), block), expected, rtol=1e-9, atol=1e-12)
+    assert np.allclose(tool_poses._inverse_diagonal_blocks(matrix.tocsr(), block), expected, rtol=1e-9, atol=1e-12)
 
 
 def test_model_and_poses_fitted_together(moving):
