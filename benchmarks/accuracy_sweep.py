@@ -1,8 +1,9 @@
 """Accuracy against truth over many simulator seeds: what a pipeline tuned on a few sessions gets wrong.
 
 Run: ``/work/venv/bin/python benchmarks/accuracy_sweep.py --seeds 7-12 [--frames 90] [--exposure 0.5] [--jobs 2]
-[--out DIR]`` (``--exposure``: the cameras' shutter open for that fraction of each frame interval, so that moving
-dots smear; 0, the default, renders them sharp)
+[--scene KEY=VALUE ...] [--out DIR]`` (``--exposure``: the cameras' shutter open for that fraction of each frame
+interval, so that moving dots smear; 0, the default, renders them sharp; ``--scene``: any other field of
+``simulate.Scene``, the value read as YAML, e.g. ``--scene n_bumps=3 --scene "bump_mm=[0.5, 1.5]"``)
 
 The tests and the demo use a handful of seeds. This renders a session per
 seed, condition (manual, robot) and scene variant (``plain``; ``second``: a
@@ -37,6 +38,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+import yaml  # noqa: E402
 from scipy import signal  # noqa: E402
 
 from tremor import background, bundle, colour, detection, io, rigid, simulate, spectrum, tool, validate  # noqa: E402
@@ -46,10 +48,15 @@ VARIANTS = {"plain": {}, "second": {"second_instrument": True}, "static": {"stat
 
 
 def band_rms(xyz: np.ndarray, tracked: np.ndarray, fps: float, band_hz=(4.0, 12.0), exposure_s=0.0) -> np.ndarray:
-    """Per-axis RMS of the band over the tracked frames, (3,) mm (untracked frames held at the mean)."""
+    """Per-axis RMS of the band over the tracked frames, (3,) mm.
+
+    Untracked frames are bridged by straight lines between their tracked neighbours (held at the mean instead,
+    each gap's two steps read as tremor: one session, 2 of 90 frames untracked, read 0.15 mm in y, true 0.01).
+    """
     sos = signal.butter(4, np.asarray(band_hz) / (fps / 2), "band", output="sos")
-    filled = np.where(tracked[:, None], xyz - np.nanmean(xyz[tracked], 0), 0.0)
-    filled = spectrum.undo_exposure(filled, fps, exposure_s)
+    frames, known = np.arange(len(xyz)), np.flatnonzero(tracked)
+    filled = np.column_stack([np.interp(frames, known, xyz[known, axis]) for axis in range(3)])
+    filled = spectrum.undo_exposure(filled - filled.mean(0), fps, exposure_s)
     return np.sqrt(np.mean(signal.sosfiltfilt(sos, filled, axis=0)[tracked] ** 2, axis=0))
 
 
@@ -67,14 +74,14 @@ def model_error(model: np.ndarray, marker_index: np.ndarray, points: dict, truth
     return float(np.linalg.norm(aligned - body, axis=1).max())
 
 
-def run_session(job: tuple[int, str, str, int, float, str]) -> dict:
+def run_session(job: tuple[int, str, str, int, dict, str]) -> dict:
     """One rendered session through the chain, scored against its truth."""
-    seed, condition, variant, n_frames, exposure, out = job
+    seed, condition, variant, n_frames, scene, out = job
     row = {"session": f"{condition}{seed}_{variant}"}
     try:
         session_dir, truth_path = simulate.simulate_session(Path(out) / row["session"], "s", seed=seed,
                                                             condition=condition, n_frames=n_frames,
-                                                            exposure=exposure, **VARIANTS[variant])
+                                                            **{**scene, **VARIANTS[variant]})
         truth, truth_attrs = io.read_h5(truth_path)
         fps = float(truth_attrs["fps"])
         rig = StereoRig.from_h5(truth_path)
@@ -117,6 +124,14 @@ def run_session(job: tuple[int, str, str, int, float, str]) -> dict:
     return row
 
 
+def scene_setting(text: str) -> tuple[str, object]:
+    """'n_bumps=3' -> ('n_bumps', 3): a Scene field and its value, read as YAML."""
+    key, equals, value = text.partition("=")
+    if not equals or not key.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE, a field of simulate.Scene")
+    return key.strip(), yaml.safe_load(value)
+
+
 def seed_list(text: str) -> list[int]:
     """'7-12' or '1,3,5' -> seeds."""
     if "-" in text:
@@ -133,14 +148,18 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=90)
     parser.add_argument("--exposure", type=float, default=0.0,
                         help="fraction of the frame interval the shutter is open")
+    parser.add_argument("--scene", type=scene_setting, action="append", default=[], metavar="KEY=VALUE",
+                        help="a simulate.Scene field for every session (repeatable), e.g. n_bumps=3")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, help="keep the rendered sessions here (default: a temporary folder)")
     args = parser.parse_args()
+    scene = {"exposure": args.exposure, **dict(args.scene)}
+    simulate.scene_for("manual", 0, **dict(scene))  # an unknown field stops here, not in every job
     columns = ["session", "bg_unseen", "T_mm", "model", "model_mm", "tracked", "rmse_mm", "band_x", "band_y", "band_z",
                "error"]
     with tempfile.TemporaryDirectory() as scratch:
         out = str(args.out or scratch)
-        jobs = [(s, c, v, args.frames, args.exposure, out)
+        jobs = [(s, c, v, args.frames, scene, out)
                 for s in args.seeds for c in args.conditions for v in args.variants]
         print("\t".join(columns), flush=True)
         with ProcessPoolExecutor(args.jobs) as pool:

@@ -294,9 +294,9 @@ def mjpg_chroma(bgr):
     return cv2.cvtColor(np.clip(ycc + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_YCrCb2BGR)
 
 
-def ellipses(centres, axes, grey=140, supersample=8, size=(320, 240)):
-    """Green ellipses (semi-axes ``axes`` in x, y, px) drawn by area coverage on a flat grey, blurred like a lens,
-    through MJPG's chroma subsampling."""
+def ellipses(centres, axes, grey=140, supersample=8, size=(320, 240), blur_px=0.8):
+    """Green ellipses (semi-axes ``axes`` in x, y, px) drawn by area coverage on a flat grey, blurred like a lens
+    (Gaussian of ``blur_px``), through MJPG's chroma subsampling."""
     width, height = size
     yy, xx = np.mgrid[:height * supersample, :width * supersample]
     cover = np.zeros((height, width), np.float32)
@@ -305,7 +305,7 @@ def ellipses(centres, axes, grey=140, supersample=8, size=(320, 240)):
         fine = u**2 + v**2 <= 1
         cover += fine.reshape(height, supersample, width, supersample).mean(axis=(1, 3))
     mixed = grey * (1 - cover[..., None]) + np.array(GREEN, np.float32) * cover[..., None]
-    return mjpg_chroma(np.clip(cv2.GaussianBlur(mixed, (0, 0), 0.8) + 0.5, 0, 255).astype(np.uint8))
+    return mjpg_chroma(np.clip(cv2.GaussianBlur(mixed, (0, 0), blur_px) + 0.5, 0, 255).astype(np.uint8))
 
 
 def test_coverage_is_re_spread_inside_chromas_2x2_blocks():
@@ -328,6 +328,39 @@ def test_coverage_is_re_spread_inside_chromas_2x2_blocks():
     old, new = np.concatenate(errors["block means"]), np.concatenate(errors["re-spread"])
     assert old.max() > 0.06 and new.max() < 0.05, (old.max(), new.max())
     assert new.mean() < old.mean(), (old.mean(), new.mean())
+
+
+def test_two_touching_markers_are_two_blobs(monkeypatch):
+    """Defocus merges two dots painted close together into one blob: it is split at its waist, each centre on its dot.
+
+    A single dot seen obliquely, as elongated, has no waist and stays one blob.
+    """
+    mask = np.hypot(*(np.mgrid[:240, :320][::-1] - np.array([160.0, 120.0])[:, None, None])) <= 7
+    model = colour.fit_colour_model([ellipses([(160, 120)], (7, 7))], [mask])
+    rng = np.random.default_rng(3)
+    firsts = np.array([(x + rng.uniform(0, 1), y + rng.uniform(0, 1)) for x in (40, 130, 220) for y in (40, 120, 190)])
+    turns = rng.uniform(0, np.pi / 2, len(firsts))
+    seconds = firsts + 15.5 * np.column_stack([np.cos(turns), np.sin(turns)])  # 1.5 px apart at radius 7
+    image = ellipses(np.vstack([firsts, seconds]), (7, 7), blur_px=1.3)
+    centres = np.vstack([firsts, seconds])
+
+    def found(image):
+        blobs = detection.detect_blobs(model, image)
+        return np.column_stack([blobs["x"], blobs["y"]])
+
+    pairs = found(image)
+    assert len(pairs) == len(centres), pairs
+    errors = np.linalg.norm(pairs[None] - centres[:, None], axis=2).min(axis=1)
+    print(f"\ntouching pairs: {len(pairs)} centres, {errors.mean():.3f} px mean, {errors.max():.3f} px at most from "
+          "their dots")
+    assert errors.max() < 0.3, errors
+    with monkeypatch.context() as unsplit:
+        unsplit.setattr(detection, "_TOUCHING_WAIST", 0.0)
+        # Unsplit, a pair is one blob (mostly twice a dot's area, beyond what the model learnt: dropped).
+        assert len(found(image)) <= len(firsts), "the pairs do not touch: nothing to split"
+    obliques = found(ellipses(firsts, (9.5, 5.2), blur_px=1.3))  # a dot's area, 1.8 times as long as wide
+    assert len(obliques) == len(firsts)
+    assert np.linalg.norm(obliques[None] - firsts[:, None], axis=2).min(axis=1).max() < 0.1
 
 
 def shaded_shaft_discs(centres, half_width=10.0, rows=(40, 100, 160, 210), size=(320, 240)):

@@ -54,6 +54,17 @@ took it to 0.07-0.10 px (0.4: 0.08-0.11; 0.5: 0.10-0.13), background
 markers unchanged at 0.04 px; the figures above are from before that fix.
 It costs thin, isolated blobs on a flat surround: 2 x 5 px
 ellipses on grey, 0.070 px largest error against 0.045 without.
+
+Two dots painted close together merge into one blob under defocus (on a
+harsher simulator, 1.3 px of blur, JPEG quality 50: two dots 1.3 mm apart
+and 1 mm wide, facing the camera, merged in 43 of 90 frames, and the blob's
+centre lay between them, on neither). A blob that narrows between two lobes
+is split at its waist (:func:`_touching_halves`), each half's centre its
+own coverage's centroid: there both dots were found in 75 of the 90 frames
+(32 before). The default simulator's detections (seeds 1-6, both
+conditions, 30 frames) are unchanged by it, and no blob of the lab's
+images is split; the test costs 0.4 ms of a frame pair's ~7 ms (cProfile,
+the benchmark's 300-frame session).
 """
 from __future__ import annotations
 
@@ -77,6 +88,11 @@ BLOB_FIELDS = ("x", "y", "area", "score")
 # on a demo frame pair 0.59 ms a pass plus 0.18 us a cell, one thread.
 _PASS_OVERHEAD_CELLS = 3200
 CAMERAS = ("left", "right")
+# Two touching markers (see _touching_halves): a blob at least this elongated, narrowing between its lobes to at
+# most this fraction of the narrower lobe's width, each lobe at least this share of its area.
+_TOUCHING_MIN_ELONGATION = 1.6
+_TOUCHING_WAIST = 0.6
+_TOUCHING_MIN_SHARE = 0.3
 
 
 def _empty_blobs() -> dict[str, np.ndarray]:
@@ -98,7 +114,7 @@ def _patch_moments(weights: np.ndarray, x0: np.ndarray, y0: np.ndarray) -> tuple
     (:func:`_moment_basis`), taken from the patch's middle so that they stay small.
     """
     n, size = weights.shape[:2]
-    sums = weights.reshape(n, -1).astype(float) @ _moment_basis(size)
+    sums = weights.reshape(n, size * size).astype(float) @ _moment_basis(size)
     m0 = sums[:, 0]
     safe = np.where(m0 > 0, m0, 1)
     mx, my = sums[:, 1] / safe, sums[:, 2] / safe
@@ -536,14 +552,19 @@ def detect_many(
     cells = np.ceil((boxes[:, 2:].max(axis=1) * scale + 2 * window_pad_px) / scale).astype(int)
     x, y = np.empty(len(boxes)), np.empty(len(boxes))
     area, score, good = np.empty(len(boxes)), np.empty(len(boxes)), np.empty(len(boxes), bool)
+    seconds = []
     for group, group_cells in _size_classes(cells):
-        (x[group], y[group], area[group], score[group], good[group]) = _measure(
+        (x[group], y[group], area[group], score[group], good[group], (row, *second)) = _measure(
             jobs, binaries, boxes[group], starts[group], job_of[group], group_cells, scale, is_prob,
             threshold=threshold, grow_threshold=grow_threshold, centre_ring_px=centre_ring_px,
             min_area_px=min_area_px, block_detail_min_px=block_detail_min_px, coverage_floor=coverage_floor)
+        seconds.append((job_of[group][row], *second))
+    second_job, second_x, second_y, second_area, second_good, second_score = (
+        np.concatenate(column) for column in zip(*seconds))
     for k in present:
-        mine = good & (job_of == k)
-        results[k] = {"x": x[mine], "y": y[mine], "area": area[mine], "score": score[mine]}
+        mine, theirs = good & (job_of == k), second_good & (second_job == k)
+        results[k] = {"x": np.r_[x[mine], second_x[theirs]], "y": np.r_[y[mine], second_y[theirs]],
+                      "area": np.r_[area[mine], second_area[theirs]], "score": np.r_[score[mine], second_score[theirs]]}
     return results
 
 
@@ -568,6 +589,56 @@ def _size_classes(cells: np.ndarray) -> list[tuple[np.ndarray, int]]:
         return [(np.arange(n), largest)]
     best = int(k[np.argmin(split)])
     return [(np.sort(order[:best]), int(ordered[best - 1])), (np.sort(order[best:]), largest)]
+
+
+def _touching_halves(inside: np.ndarray, elongation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The windows whose blob is two markers touching, and the first marker's side of the waist between them.
+
+    Defocus merges two dots painted close together (1.3 mm apart and 1 mm wide, under 1.3 px of blur) into one
+    blob whose centroid lies between them, on neither. Such a blob is elongated and its width along its long
+    axis narrows between two lobes; a single dot seen obliquely is an ellipse, widest in its middle.
+
+    Parameters
+    ----------
+    inside : (n, P, P) bool
+        Each window's blob.
+    elongation : (n,) float
+        Each blob's ratio of its long to its short axis.
+
+    Returns
+    -------
+    index : (p,) int
+        The windows holding two touching markers.
+    first : (p, P, P) bool
+        Each one's pixels on the first marker's side of the waist (the rest are the second's).
+    """
+    size = inside.shape[1]
+    index = np.flatnonzero(elongation >= _TOUCHING_MIN_ELONGATION)
+    if not len(index):
+        return index, np.zeros((0, size, size), bool)
+    blobs = inside[index]
+    area, cx, cy, sxx, syy, sxy = _patch_moments(blobs, np.zeros(len(index)), np.zeros(len(index)))
+    turn = 0.5 * np.arctan2(2 * sxy, sxx - syy)
+    yy, xx = np.mgrid[0:size, 0:size]
+    along = ((xx - cx[:, None, None]) * np.cos(turn)[:, None, None]
+             + (yy - cy[:, None, None]) * np.sin(turn)[:, None, None])
+    # The blob's width at each whole pixel along its long axis (bin b at along = b - size), smoothed over three.
+    bins = 2 * size + 1
+    # floor, not round: round's halves go to the even neighbour, and along an axis through a pixel edge every
+    # column would fall in every other bin.
+    slot = np.floor(along + size + 0.5).astype(int) + bins * np.arange(len(index))[:, None, None]
+    counts = np.bincount(slot[blobs], minlength=bins * len(index)).reshape(len(index), bins)
+    padded = np.pad(counts.astype(float), ((0, 0), (1, 1)))
+    width = (padded[:, :-2] + padded[:, 1:-1] + padded[:, 2:]) / 3
+    # How far each point lies below the widest point on either side of it: 1 all along an ellipse.
+    lobes = np.minimum(np.maximum.accumulate(width, axis=1), np.maximum.accumulate(width[:, ::-1], axis=1)[:, ::-1])
+    depth = np.divide(width, lobes, out=np.ones_like(width), where=lobes > 0)
+    waist = np.argmin(depth, axis=1)
+    first = along < (waist - size)[:, None, None]
+    share = (first & blobs).sum(axis=(1, 2)) / np.maximum(area, 1)
+    touching = (area >= 8) & (depth[np.arange(len(index)), waist] <= _TOUCHING_WAIST) & (
+        np.minimum(share, 1 - share) >= _TOUCHING_MIN_SHARE)
+    return index[touching], first[touching]
 
 
 def _measure(
@@ -599,6 +670,10 @@ def _measure(
     x, y, area, score : (m,) float
     good : (m,) bool
         Within the colour model's area and shape limits.
+    second : tuple of (p,) arrays
+        Blobs that are two markers touching (:func:`_touching_halves`) give
+        their first marker in the rows above and their second here: the
+        row it shares a window with, x, y, area, good, score.
     """
     present = np.unique(job_of)
     size = cells * scale
@@ -668,11 +743,23 @@ def _measure(
         weights = np.maximum(coverage - np.float32(coverage_floor), 0) * ring
     weight, x, y, *_ = _patch_moments(weights, x0, y0)
     score = (probability * inside).sum(axis=(1, 2)) / np.maximum(area, 1)
+    smallest = np.maximum(limits["area_min"], min_area_px)
     good = (
-        (area >= np.maximum(limits["area_min"], min_area_px)) & (area <= limits["area_max"])
+        (area >= smallest) & (area <= limits["area_max"])
         & (elongation <= limits["max_elongation"]) & (fill >= limits["min_fill"]) & (weight > 0)
     )
-    return x, y, area.astype(float), score.astype(float), good
+    split, first = _touching_halves(inside, elongation)
+    second = (split, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, bool), np.zeros(0))
+    if len(split):
+        halves = []
+        for side in (first, ~first):
+            half_weight, half_x, half_y, *_ = _patch_moments(weights[split] * side, x0[split], y0[split])
+            half_area = (inside[split] & side).sum(axis=(1, 2)).astype(float)
+            half_good = (half_area >= smallest[split]) & (half_area <= limits["area_max"][split]) & (half_weight > 0)
+            halves.append((half_x, half_y, half_area, half_good))
+        (x[split], y[split], area[split], good[split]), (half_x, half_y, half_area, half_good) = halves
+        second = (split, half_x, half_y, half_area, half_good, score[split].astype(float))
+    return x, y, area.astype(float), score.astype(float), good, second
 
 
 def _coarse_hsv(bgr: np.ndarray, downsample: int) -> np.ndarray:
