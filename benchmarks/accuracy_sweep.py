@@ -50,8 +50,9 @@ VARIANTS = {"plain": {}, "second": {"second_instrument": True}, "static": {"stat
 def band_rms(xyz: np.ndarray, tracked: np.ndarray, fps: float, band_hz=(4.0, 12.0), exposure_s=0.0) -> np.ndarray:
     """Per-axis RMS of the band over the tracked frames, (3,) mm.
 
-    Untracked frames are bridged by straight lines between their tracked neighbours (held at the mean instead,
-    each gap's two steps read as tremor: one session, 2 of 90 frames untracked, read 0.15 mm in y, true 0.01).
+    Untracked frames are bridged by straight lines between their tracked neighbours. Held at the mean instead, a
+    gap's two steps read as tremor: with 1 of its 90 frames untracked, robot14_plain of the README's harsher
+    sweep read 0.045 mm in x, its truth so treated 0.041; bridged, 0.007 and 0.005.
     """
     sos = signal.butter(4, np.asarray(band_hz) / (fps / 2), "band", output="sos")
     frames, known = np.arange(len(xyz)), np.flatnonzero(tracked)
