@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tremor import calibration, simulate
+from tremor import board, calibration, simulate
 
 
 def main() -> None:
@@ -21,7 +21,7 @@ def main() -> None:
             folder = Path(tmp) / f"{size[0]}x{size[1]}"
             truth = simulate.render_calibration_views(folder, scene)["rig"]
             start = time.perf_counter()
-            detections = calibration.detect_pairs(calibration.pairs_in_folder(folder), scene.inner_corners)
+            detections = board.detect_pairs(board.pairs_in_folder(folder), scene.inner_corners)
             detected = time.perf_counter()
             rig, report = calibration.calibrate_detections(detections, scene.square_mm, source=str(folder))
             done = time.perf_counter()

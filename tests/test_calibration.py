@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from tremor import calibration, io, rigid
+from tremor import board, calibration, io, rigid
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 LAB = DATA / "lab_suturing_robot_05-04-17" / "Calibration"
@@ -24,7 +24,7 @@ def lab_detections():
     _need(LAB)
     # On this worn, JPEG-compressed print the detector's corners polished by a saddle fit beat cornerSubPix
     # (held-out edge sd 0.038 vs 0.097 mm).
-    return calibration.detect_pairs(calibration.pairs_in_folder(LAB), (11, 11), refine=False)
+    return board.detect_pairs(board.pairs_in_folder(LAB), (11, 11), refine=False)
 
 
 @pytest.fixture(scope="module")
@@ -142,15 +142,15 @@ def test_lab_held_out_edge_spread(lab_held_out_edge_errors):
 
 def test_wrong_board_size_names_the_size_found():
     _need(LAB)
-    pairs = calibration.pairs_in_folder(LAB)[:4]
+    pairs = board.pairs_in_folder(LAB)[:4]
     with pytest.raises(io.InputError, match="11x11"):
-        calibration.detect_pairs(pairs, (10, 11))
+        board.detect_pairs(pairs, (10, 11))
 
 
 def test_opencv_sample_pairs():
     _need(OPENCV)
     pairs = [(int(p.stem[4:]), p, OPENCV / f"right{p.stem[4:]}.jpg") for p in sorted(OPENCV.glob("left*.jpg"))]
-    detections = calibration.detect_pairs(pairs, (9, 6))
+    detections = board.detect_pairs(pairs, (9, 6))
     assert not detections["skipped"] and all(len(v[side][0]) == 54 for v in detections["views"] for side in ("left", "right"))
     rig, report = calibration.calibrate_detections(detections, 30.0, source=str(OPENCV))
     assert len(report["pairs_used"]) >= 12
@@ -294,7 +294,7 @@ def test_saddle_points_recover_a_sub_pixel_corner():
     corner = np.array([40.3, 39.6])
     image = _checker_corner_image(corner, 20)
     start = np.array([corner + (1.2, -0.8), [3.0, 3.0]], np.float32)
-    found = calibration.saddle_points(image, start, 10)
+    found = board.saddle_points(image, start, 10)
     assert np.linalg.norm(found[0] - corner) < 0.05
     assert np.array_equal(found[1], start[1])  # its window leaves the image: left where it was
 
