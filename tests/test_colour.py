@@ -1,4 +1,5 @@
 """Colour models: posterior lookup table, annotations, markers.h5, and the lab's real annotations."""
+import math
 from pathlib import Path
 
 import cv2
@@ -111,6 +112,11 @@ def test_markers_h5_round_trip(tmp_path):
     np.testing.assert_array_equal(back["tool"].lut, models["tool"].lut)
     assert back["tool"].n_components == 2
     np.testing.assert_array_equal(colour.probability_image(back["background"], image), colour.probability_image(models["background"], image))
+    # The markers' median area: the disc scene's discs, radius 8 px.
+    assert back["background"].marker_area == models["background"].marker_area == pytest.approx(np.pi * 64, rel=0.15)
+    older = dict(datasets["tool"])
+    del older["marker_area"]  # a markers.h5 written before the area was kept
+    assert math.isnan(colour.ColourModel.from_group(older).marker_area)
 
 
 def write_annotations(root, kind, image, mask):

@@ -363,6 +363,23 @@ def test_two_touching_markers_are_two_blobs(monkeypatch):
     assert np.linalg.norm(obliques[None] - firsts[:, None], axis=2).min(axis=1).max() < 0.1
 
 
+@pytest.mark.parametrize("radius, split", [(7, True), (3, False)])
+def test_only_lobes_of_a_marker_s_size_are_split(radius, split):
+    """Two lobes joined by a neck: two touching markers where each lobe is most of a marker's area (here 150 px);
+    at a fraction of it, a half-hidden dot's sliver, which can narrow as well."""
+    blob = np.zeros((48, 48), np.uint8)
+    for x in (24 - radius - 1, 24 + radius + 1):
+        cv2.circle(blob, (x, 24), radius, 1, -1)
+    cv2.line(blob, (24 - radius, 24), (24 + radius, 24), 1, 1)
+    ys, xs = np.nonzero(blob)
+    spread = np.linalg.eigvalsh(np.cov(np.vstack([xs, ys])))
+    index, first = detection._touching_halves(blob[None].astype(bool), np.array([np.sqrt(spread[1] / spread[0])]),
+                                              np.array([150.0]))
+    assert len(index) == int(split)
+    if split:
+        assert np.count_nonzero(first[0] & blob.astype(bool)) == pytest.approx(blob.sum() / 2, abs=radius)
+
+
 def shaded_shaft_discs(centres, half_width=10.0, rows=(40, 100, 160, 210), size=(320, 240)):
     """Green discs on horizontal steel shafts (shaded across, a specular line, a faint warm tint) over pink
     tissue, through MJPG's chroma subsampling."""

@@ -347,8 +347,9 @@ def test_a_bump_smears_the_background_about_its_mean_position_over_the_exposure(
             truth_errors.append(np.linalg.norm(result["blurred"]["background_blob"][k]
                                                - result["sharp"]["background_blob"][k] - shift))
     print(f"\n{len(ratios)} markers smeared {min(smears):.1f}-{max(smears):.1f} px: variance ratio median "
-          f"{np.median(ratios):.2f} ({min(ratios):.2f}-{max(ratios):.2f}), centres {min(centre_errors):.3f}-{max(centre_errors):.3f} px from "
-          f"the path's mean, the truth's {min(truth_errors):.3f}-{max(truth_errors):.3f} px")
+          f"{np.median(ratios):.2f} ({min(ratios):.2f}-{max(ratios):.2f}), centres "
+          f"{min(centre_errors):.3f}-{max(centre_errors):.3f} px from the path's mean, the truth's "
+          f"{min(truth_errors):.3f}-{max(truth_errors):.3f} px")
     assert len(ratios) >= 30
     assert abs(np.median(ratios) - 1) < 0.1 and np.all(np.abs(np.array(ratios) - 1) < 0.3), ratios
     assert np.median(centre_errors) < 0.03 and max(centre_errors) < 0.08, centre_errors

@@ -60,6 +60,9 @@ class ColourModel:
         Largest ratio of a blob's principal axes.
     min_fill : float
         Smallest ratio of a blob's area to that of its moment ellipse.
+    marker_area : float
+        Median area of the annotated markers, px (NaN in a model stored
+        before it was kept).
     n_components : int
         Number of marker mixture components used.
     bic_components, bic : (j,) int, (j,) float
@@ -82,6 +85,7 @@ class ColourModel:
     n_components: int
     bic_components: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     bic: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    marker_area: float = float("nan")
     table: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -97,11 +101,12 @@ class ColourModel:
     @classmethod
     def from_group(cls, group: Mapping[str, Any]) -> "ColourModel":
         """Rebuild a model from :meth:`to_datasets` output (or an HDF5 group read back)."""
-        missing = [name for name in _STORED if name not in group]
+        missing = [name for name in _STORED if name not in group and name not in _LATER]
         if missing:
             raise io.InputError(f"colour model group lacks {', '.join(missing)}")
-        values = {name: np.asarray(group[name]) for name in _STORED}
-        for name in ("uniform_weight", "prior", "value_min", "area_min", "area_max", "max_elongation", "min_fill"):
+        values = {name: np.asarray(group[name]) for name in _STORED if name in group}
+        for name in ("uniform_weight", "prior", "value_min", "area_min", "area_max", "max_elongation", "min_fill",
+                     *(name for name in _LATER if name in values)):
             values[name] = float(values[name])
         values["n_components"] = int(values["n_components"])
         values["lut"] = values["lut"].astype(np.float32)
@@ -109,6 +114,8 @@ class ColourModel:
 
 
 _STORED = [name for name in ColourModel.__dataclass_fields__ if name != "table"]
+# Kept since a later version: a markers.h5 written before lacks them, and the model takes their defaults.
+_LATER = ("marker_area",)
 
 
 def load_annotations(
@@ -405,6 +412,7 @@ def fit_colour_model(
         n_components=marker_gmm.n_components,
         bic_components=bic_components,
         bic=bic,
+        marker_area=float(np.median(shapes[:, 0])),
     )
     log.info(
         "colour model: %d marker pixels in %d images, %d components%s, value_min %.0f, area %.0f..%.0f px; "

@@ -61,10 +61,14 @@ and 1 mm wide, facing the camera, merged in 43 of 90 frames, and the blob's
 centre lay between them, on neither). A blob that narrows between two lobes
 is split at its waist (:func:`_touching_halves`), each half's centre its
 own coverage's centroid: there both dots were found in 75 of the 90 frames
-(32 before). The default simulator's detections (seeds 1-6, both
-conditions, 30 frames) are unchanged by it, and no blob of the lab's
-images is split; the test costs 0.4 ms of a frame pair's ~7 ms (cProfile,
-the benchmark's 300-frame session).
+(32 before). Each lobe must be at least 0.4 of an annotated marker's
+median area: without that, slivers of half-hidden dots (12-71 px against
+~150) were split in three of the four demo sessions. With it, in the demo
+only S02_manual changes: two dots merged in 7 frames (the blob's centre
+2.2-3.8 px from either) are found within 0.3 px each. The default
+simulator's detections on seeds 1-6 (both conditions, 30 frames) are
+unchanged, and no blob of the lab's images is split; the test costs 0.4 ms
+of a frame pair's ~7 ms (cProfile, the benchmark's 300-frame session).
 """
 from __future__ import annotations
 
@@ -89,10 +93,12 @@ BLOB_FIELDS = ("x", "y", "area", "score")
 _PASS_OVERHEAD_CELLS = 3200
 CAMERAS = ("left", "right")
 # Two touching markers (see _touching_halves): a blob at least this elongated, narrowing between its lobes to at
-# most this fraction of the narrower lobe's width, each lobe at least this share of its area.
+# most this fraction of the narrower lobe's width, each lobe at least this share of its area and this fraction of
+# an annotated marker's (median) area.
 _TOUCHING_MIN_ELONGATION = 1.6
 _TOUCHING_WAIST = 0.6
 _TOUCHING_MIN_SHARE = 0.3
+_TOUCHING_MIN_LOBE = 0.4
 
 
 def _empty_blobs() -> dict[str, np.ndarray]:
@@ -559,10 +565,9 @@ def detect_many(
             threshold=threshold, grow_threshold=grow_threshold, centre_ring_px=centre_ring_px,
             min_area_px=min_area_px, block_detail_min_px=block_detail_min_px, coverage_floor=coverage_floor)
         seconds.append((job_of[group][row], *second))
-    second_job, second_x, second_y, second_area, second_good, second_score = (
-        np.concatenate(column) for column in zip(*seconds))
+    second_job, second_x, second_y, second_area, second_score = (np.concatenate(column) for column in zip(*seconds))
     for k in present:
-        mine, theirs = good & (job_of == k), second_good & (second_job == k)
+        mine, theirs = good & (job_of == k), second_job == k
         results[k] = {"x": np.r_[x[mine], second_x[theirs]], "y": np.r_[y[mine], second_y[theirs]],
                       "area": np.r_[area[mine], second_area[theirs]], "score": np.r_[score[mine], second_score[theirs]]}
     return results
@@ -591,12 +596,15 @@ def _size_classes(cells: np.ndarray) -> list[tuple[np.ndarray, int]]:
     return [(np.sort(order[:best]), int(ordered[best - 1])), (np.sort(order[best:]), largest)]
 
 
-def _touching_halves(inside: np.ndarray, elongation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _touching_halves(inside: np.ndarray, elongation: np.ndarray,
+                     marker_area: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The windows whose blob is two markers touching, and the first marker's side of the waist between them.
 
     Defocus merges two dots painted close together (1.3 mm apart and 1 mm wide, under 1.3 px of blur) into one
     blob whose centroid lies between them, on neither. Such a blob is elongated and its width along its long
-    axis narrows between two lobes; a single dot seen obliquely is an ellipse, widest in its middle.
+    axis narrows between two lobes; a single dot seen obliquely is an ellipse, widest in its middle. Each lobe
+    must be most of a marker: a dot half hidden or wrapped round the shaft, a thin sliver, can narrow too (on
+    the demo's sessions, slivers of 12-71 px against markers of ~150).
 
     Parameters
     ----------
@@ -604,6 +612,8 @@ def _touching_halves(inside: np.ndarray, elongation: np.ndarray) -> tuple[np.nda
         Each window's blob.
     elongation : (n,) float
         Each blob's ratio of its long to its short axis.
+    marker_area : (n,) float
+        The median area of an annotated marker of each window's kind, px (NaN: never split).
 
     Returns
     -------
@@ -636,8 +646,9 @@ def _touching_halves(inside: np.ndarray, elongation: np.ndarray) -> tuple[np.nda
     waist = np.argmin(depth, axis=1)
     first = along < (waist - size)[:, None, None]
     share = (first & blobs).sum(axis=(1, 2)) / np.maximum(area, 1)
-    touching = (area >= 8) & (depth[np.arange(len(index)), waist] <= _TOUCHING_WAIST) & (
-        np.minimum(share, 1 - share) >= _TOUCHING_MIN_SHARE)
+    lobe = np.minimum(share, 1 - share)
+    touching = ((depth[np.arange(len(index)), waist] <= _TOUCHING_WAIST) & (lobe >= _TOUCHING_MIN_SHARE)
+                & (lobe * area >= _TOUCHING_MIN_LOBE * marker_area[index]))
     return index[touching], first[touching]
 
 
@@ -673,7 +684,7 @@ def _measure(
     second : tuple of (p,) arrays
         Blobs that are two markers touching (:func:`_touching_halves`) give
         their first marker in the rows above and their second here: the
-        row it shares a window with, x, y, area, good, score.
+        row it shares a window with, x, y, area, score.
     """
     present = np.unique(job_of)
     size = cells * scale
@@ -690,7 +701,7 @@ def _measure(
     pixels = np.concatenate([_windows(jobs[k][1], x0[ranges[k]], y0[ranges[k]], size) for k in present])
     models = [model for model, _, _ in jobs]
     limits = {name: np.array([getattr(model, name) for model in models], float)[job_of]
-              for name in ("area_min", "area_max", "max_elongation", "min_fill", "value_min")}
+              for name in ("area_min", "area_max", "max_elongation", "min_fill", "value_min", "marker_area")}
     if is_prob:
         probability = pixels.astype(np.float32)
         grow = probability
@@ -748,8 +759,8 @@ def _measure(
         (area >= smallest) & (area <= limits["area_max"])
         & (elongation <= limits["max_elongation"]) & (fill >= limits["min_fill"]) & (weight > 0)
     )
-    split, first = _touching_halves(inside, elongation)
-    second = (split, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, bool), np.zeros(0))
+    split, first = _touching_halves(inside, elongation, limits["marker_area"])
+    second = (split[:0], np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
     if len(split):
         halves = []
         for side in (first, ~first):
@@ -757,8 +768,11 @@ def _measure(
             half_area = (inside[split] & side).sum(axis=(1, 2)).astype(float)
             half_good = (half_area >= smallest[split]) & (half_area <= limits["area_max"][split]) & (half_weight > 0)
             halves.append((half_x, half_y, half_area, half_good))
-        (x[split], y[split], area[split], good[split]), (half_x, half_y, half_area, half_good) = halves
-        second = (split, half_x, half_y, half_area, half_good, score[split].astype(float))
+        (first_x, first_y, first_area, first_good), (half_x, half_y, half_area, half_good) = halves
+        both = first_good & half_good  # else the blob stays as it was measured
+        split = split[both]
+        x[split], y[split], area[split], good[split] = first_x[both], first_y[both], first_area[both], True
+        second = (split, half_x[both], half_y[both], half_area[both], score[split].astype(float))
     return x, y, area.astype(float), score.astype(float), good, second
 
 
