@@ -155,7 +155,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="keep the rendered sessions here (default: a temporary folder)")
     args = parser.parse_args()
     scene = {"exposure": args.exposure, **dict(args.scene)}
-    simulate.scene_for("manual", 0, **dict(scene))  # an unknown field stops here, not in every job
+    simulate.scene_for("manual", 0, **scene)  # an unknown field stops here, not in every job
     columns = ["session", "bg_unseen", "T_mm", "model", "model_mm", "tracked", "rmse_mm", "band_x", "band_y", "band_z",
                "error"]
     with tempfile.TemporaryDirectory() as scratch:
