@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from tremor import background, io, rigid
+from tremor import background, io, rigid, stereo
 from tremor.calibration import StereoRig
 
 simulate = pytest.importorskip("tremor.simulate")
@@ -22,7 +22,7 @@ SEED = 0  # rows of markers along the epipolar lines: one-to-one epipolar matchi
 def session(tmp_path_factory):
     out = tmp_path_factory.mktemp("e2e")
     session_dir, truth_path = simulate.simulate_session(out, "e2e", seed=SEED, n_frames=N_FRAMES)
-    truth, _ = io.read_h5(truth_path)
+    truth, truth_attrs = io.read_h5(truth_path)
     rig = StereoRig.from_h5(truth_path)
     models = colour.fit_marker_models(session_dir / "Color_Markers")
     detections = detection.detect_video(session_dir / "left_video.avi", session_dir / "right_video.avi", models)
@@ -38,7 +38,7 @@ def session(tmp_path_factory):
     order = np.array([np.bincount(label[ok, i], minlength=true.shape[1]).argmax() for i in range(true.shape[1])])
     estimate, matched = points["background"][ok], true[ok][:, order]
     alignment = rigid.fit_rigid(estimate.reshape(-1, 3), matched.reshape(-1, 3))
-    return {"truth": truth, "points": points, "detections": detections, "ok": ok, "label": label,
+    return {"truth": truth, "scene": truth_attrs["params"], "rig": rig, "points": points, "detections": detections, "ok": ok, "label": label,
             "order": order, "alignment": alignment}
 
 
@@ -111,7 +111,7 @@ def test_hidden_markers_follow_the_visible_fit(session):
     "tool blob centres 0.63 px from the true projections of the dots' centres (median; 0.07-0.11 px from the "
     "visible blobs' own centres, test_detection: a dot on the round shaft, seen obliquely or partly hidden, shows "
     "its visible part, not its centre); the tool points within 1 mm of a true dot are 0.115 mm from it (median), "
-    "above 0.06 mm"))
+    "above 0.06 mm, and a perfect detector's 0.111 mm (test_the_true_blob_centres_triangulate_beyond_the_target)"))
 def test_tool_markers_median_error(session):
     points, truth = session["points"], session["truth"]
     xyz = rigid.apply(session["alignment"], points["tool_xyz"])
@@ -125,3 +125,31 @@ def test_tool_markers_median_error(session):
     print(f"tool markers: {len(errors)} within 1 mm of a true marker, median {np.median(errors):.4f} mm; "
           f"detector centre error {_centre_error_px(session, 'tool'):.3f} px")
     assert np.median(errors) <= 0.06
+
+
+def test_the_true_blob_centres_triangulate_beyond_the_target(session):
+    """What bounds the tool markers' 3D error: a dot wrapped round the thin shaft has no point that its blob
+    centre follows in both cameras. As the shaft turns, the blob centre of a dot facing the cameras moves with
+    the point r mean(cos 2a) / mean(cos a) from the axis (a: the angle about the axis over the dot's area), not
+    with the painted patch's centroid at r mean(cos a), the truth's point: the blob centres triangulate deeper.
+    Seen obliquely or half hidden, the blob is the visible part, further off. This is the perfect detector: the
+    exact visible centroid in each camera."""
+    truth, scene = session["truth"], session["scene"]
+    left, right = truth["tool_blob_px_left"], truth["tool_blob_px_right"]
+    true = truth["tool_markers_camera"]
+    xyz = stereo.triangulate(session["rig"], left.reshape(-1, 2), right.reshape(-1, 2)).reshape(true.shape)
+    error = np.linalg.norm(xyz - true, axis=2)
+    near = error < 1.0
+    radius, dot_radius = scene["shaft_diameter_mm"] / 2, scene["tool_marker_diameter_mm"] / 2
+    u, v = np.meshgrid(np.linspace(-1, 1, 401), np.linspace(-1, 1, 401))
+    angle = u[u ** 2 + v ** 2 <= 1] * dot_radius / radius
+    deeper = radius * (np.cos(angle).mean() - np.cos(2 * angle).mean() / np.cos(angle).mean())
+    facing = ((np.minimum(truth["tool_facing_left"], truth["tool_facing_right"]) > 0.9)
+              & (np.minimum(truth["tool_visible_left"], truth["tool_visible_right"]) > 0.99) & near)
+    depth = np.median((xyz - true)[facing][:, 2])
+    print(f"perfect detector: {near.sum()} tool points within 1 mm of their dot, median {np.median(error[near]):.4f} "
+          f"mm; {facing.sum()} facing both cameras {depth:.4f} mm deeper (median), the shaft's curvature says "
+          f"{deeper:.4f} mm")
+    assert facing.sum() >= 20
+    assert 0.8 * deeper <= depth <= 1.2 * deeper
+    assert np.median(error[near]) > 0.06

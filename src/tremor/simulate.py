@@ -34,7 +34,10 @@ x along the shaft from the tip); ``tool_rotation_first``, ``tool_tip_first``;
 ``calibration_corners_in_view_*``; ``annotated_*_frames`` ((frame, camera)
 rows, camera 0 left, 1 right); with a second instrument ``second_tool_*``.
 A tool dot's 3D point is the centroid of its painted patch (slightly inside
-the shaft surface), the point its blob centre follows when it faces the camera.
+the shaft surface), on the line of sight of its blob centre when it faces the
+camera. No point of a curved dot is followed by its blob centres in both
+cameras: facing them, they triangulate ~0.08 mm deeper on the default 1.4 mm
+shaft (tests/test_markers_e2e.py).
 """
 from __future__ import annotations
 
@@ -825,8 +828,8 @@ def _instrument(scene: Scene, rng, *, tip, azimuth_deg, n_markers, radius, ampli
     angles = np.pi / 2 + np.linspace(-1.9, 1.9, n_markers) * (n_markers > 1) + rng.uniform(-0.15, 0.15, n_markers)
     order = rng.permutation(n_markers)
     along = 2.0 + 1.5 * np.arange(n_markers)[order] + rng.uniform(-0.2, 0.2, n_markers)
-    # The dot's point is the centroid of its painted patch, a little inside the curved surface: it is the
-    # point whose projection the blob centre follows when the dot faces the camera.
+    # The dot's point is the centroid of its painted patch, a little inside the curved surface: on the line of
+    # sight of the blob centre when the dot faces the camera.
     half_angle = scene.tool_marker_diameter_mm / 2 / radius
     u, v = np.meshgrid(np.linspace(-1, 1, 101), np.linspace(-1, 1, 101))
     inward = float(np.cos(half_angle * u[u ** 2 + v ** 2 <= 1]).mean())
