@@ -3,7 +3,7 @@
 Run: ``/work/venv/bin/python benchmarks/accuracy_sweep.py --seeds 7-12 [--frames 90] [--exposure 0.5] [--jobs 2]
 [--scene KEY=VALUE ...] [--out DIR]`` (``--exposure``: the cameras' shutter open for that fraction of each frame
 interval, so that moving dots smear; 0, the default, renders them sharp; ``--scene``: any other field of
-``simulate.Scene``, the value read as YAML, e.g. ``--scene n_bumps=3 --scene "bump_mm=[0.5, 1.5]"``)
+``tremor.scene.Scene``, the value read as YAML, e.g. ``--scene n_bumps=3 --scene "bump_mm=[0.5, 1.5]"``)
 
 The tests and the demo use a handful of seeds. This renders a session per
 seed, condition (manual, robot) and scene variant (``plain``; ``second``: a
@@ -129,7 +129,7 @@ def scene_setting(text: str) -> tuple[str, object]:
     """'n_bumps=3' -> ('n_bumps', 3): a Scene field and its value, read as YAML."""
     key, equals, value = text.partition("=")
     if not equals or not key.strip():
-        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE, a field of simulate.Scene")
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE, a field of tremor.scene.Scene")
     return key.strip(), yaml.safe_load(value)
 
 
@@ -150,7 +150,7 @@ def main() -> None:
     parser.add_argument("--exposure", type=float, default=0.0,
                         help="fraction of the frame interval the shutter is open")
     parser.add_argument("--scene", type=scene_setting, action="append", default=[], metavar="KEY=VALUE",
-                        help="a simulate.Scene field for every session (repeatable), e.g. n_bumps=3")
+                        help="a tremor.scene.Scene field for every session (repeatable), e.g. n_bumps=3")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, help="keep the rendered sessions here (default: a temporary folder)")
     args = parser.parse_args()

@@ -1,6 +1,6 @@
 """Calibration time for 20 simulated pairs at 640x480 and 1200x900.
 
-Views come from :func:`tremor.simulate.render_calibration_views` (the same
+Views come from :func:`tremor.render.render_calibration_views` (the same
 scene at both sizes, 20 board views), so the two sizes see the same boards.
 Run: python benchmarks/bench_calibration.py
 """
@@ -10,16 +10,17 @@ from pathlib import Path
 
 import numpy as np
 
-from tremor import board, calibration, simulate
+from tremor import board, calibration, render
+from tremor.scene import scene_for
 
 
 def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for size in ((640, 480), (1200, 900)):
-            scene = simulate.scene_for("manual", 0, image_size=size, n_calibration_views=20)
+            scene = scene_for("manual", 0, image_size=size, n_calibration_views=20)
             folder = Path(tmp) / f"{size[0]}x{size[1]}"
-            truth = simulate.render_calibration_views(folder, scene)["rig"]
+            truth = render.render_calibration_views(folder, scene)["rig"]
             start = time.perf_counter()
             detections = board.detect_pairs(board.pairs_in_folder(folder), scene.inner_corners)
             detected = time.perf_counter()

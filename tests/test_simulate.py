@@ -10,6 +10,8 @@ import yaml
 
 from tremor import io, simulate
 from tremor.calibration import StereoRig
+from tremor.render import Renderer, render_calibration_views
+from tremor.scene import make_instruments, microscope_motion
 
 SEED = 1
 N_FRAMES = 60
@@ -27,7 +29,7 @@ def session(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def renderer():
-    return simulate.Renderer(simulate.scene_for("manual", SEED, subject="S01", n_frames=N_FRAMES))
+    return Renderer(simulate.scene_for("manual", SEED, subject="S01", n_frames=N_FRAMES))
 
 
 def _centroid(weights: np.ndarray) -> np.ndarray:
@@ -132,7 +134,7 @@ def test_background_colour_blobs_match_truth(session):
     _, _, truth, _ = session
     scene = simulate.scene_for("manual", SEED, subject="S01", n_frames=N_FRAMES, noise_sigma=0.0, blur_sigma_px=0.0,
                                vignetting=0.0, flicker=0.0)
-    clean = simulate.Renderer(scene)
+    clean = Renderer(scene)
     errors = []
     for frame, side in ((5, "left"), (33, "right")):
         image = clean.render(frame, side)["image"].astype(float) / 255
@@ -224,24 +226,24 @@ def test_manual_tremor_larger_than_robot():
         robot = simulate.scene_for("robot", seed)
         assert 0.05 <= manual.tremor_amplitude_mm <= 0.12 and 7 <= manual.tremor_freq_hz <= 11
         assert 5 <= manual.tremor_amplitude_mm / robot.tremor_amplitude_mm <= 10
-    tremor = {c: simulate._instruments(simulate.scene_for(c, 3, n_frames=300))[0].tremor for c in ("manual", "robot")}
+    tremor = {c: make_instruments(simulate.scene_for(c, 3, n_frames=300))[0].tremor for c in ("manual", "robot")}
     assert tremor["manual"].std() > 4 * tremor["robot"].std()
 
 
 def test_static_tool_and_known_moves():
     scene = simulate.scene_for("manual", 2, n_frames=120, static_tool=True)
-    markers = simulate._instruments(scene)[0].markers()
+    markers = make_instruments(scene)[0].markers()
     np.testing.assert_allclose(markers, np.broadcast_to(markers[0], markers.shape), atol=1e-12)
-    T, _, _ = simulate.microscope_motion(scene)
+    T, _, _ = microscope_motion(scene)
     assert np.abs(T[:, :3, 3]).max() > 0.05
     moves = (6.3, 12.6, 18.9, 25.2)
     scene = simulate.scene_for("manual", 2, n_frames=300, microscope_moves_mm=moves)
-    T, known, _ = simulate.microscope_motion(scene)
+    T, known, _ = microscope_motion(scene)
     distance = np.linalg.norm(T[:, :3, 3], axis=1)
     held = np.isfinite(known)
     np.testing.assert_allclose(distance[held], known[held], atol=1e-9)
     assert set(np.unique(known[held])) == {0.0, *moves}
-    renderer = simulate.Renderer(scene)
+    renderer = Renderer(scene)
     for frame in np.flatnonzero(held)[::10]:
         for side in ("left", "right"):
             Rcw, tcw = renderer.pose(frame, side)
@@ -273,7 +275,7 @@ def _spread(weights: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, flo
 def test_motion_blur_smears_a_moving_dot_along_its_path_about_its_true_centre():
     sharp_scene, blurred_scene = (simulate.scene_for("manual", SEED, n_frames=N_FRAMES, noise_sigma=0.0, flicker=0.0,
                                                      exposure=exposure) for exposure in (0.0, 1.0))
-    sharp, blurred = simulate.Renderer(sharp_scene), simulate.Renderer(blurred_scene)
+    sharp, blurred = Renderer(sharp_scene), Renderer(blurred_scene)
     residuals, truth_moved = [], []
     for frame in range(1, N_FRAMES - 1, 2):
         before, after = (sharp.render(f, "left") for f in (frame - 1, frame + 1))
@@ -311,14 +313,14 @@ def test_motion_blur_smears_a_moving_dot_along_its_path_about_its_true_centre():
 
 
 def test_a_motionless_instrument_under_a_still_microscope_is_sharp_at_any_exposure():
-    images = [simulate.Renderer(simulate.scene_for("manual", SEED, n_frames=60, static_tool=True, n_bumps=0,
+    images = [Renderer(simulate.scene_for("manual", SEED, n_frames=60, static_tool=True, n_bumps=0,
                                                    exposure=e)).render(30, "right")["image"] for e in (0.0, 1.0)]
     np.testing.assert_array_equal(images[0], images[1])
 
 
 def test_a_bump_smears_the_background_about_its_mean_position_over_the_exposure():
     options = dict(n_frames=N_FRAMES, noise_sigma=0.0, flicker=0.0, n_bumps=1, bump_mm=(1.0, 1.0))
-    sharp, blurred = (simulate.Renderer(simulate.scene_for("manual", SEED, exposure=e, **options)) for e in (0.0, 1.0))
+    sharp, blurred = (Renderer(simulate.scene_for("manual", SEED, exposure=e, **options)) for e in (0.0, 1.0))
     markers = sharp.holder["markers"]
 
     def projected(frame, offset=0.0):
@@ -378,7 +380,7 @@ def test_exposure_averages_a_sinusoidal_tremor_by_its_sinc():
     """Band-limited sub-frame poses: a tremor at f Hz seen over an exposure of e frames reads sinc(f e / fps)."""
     scene = simulate.scene_for("manual", SEED, n_frames=300, tremor_noise_mm=0.0, tremor_freq_jitter=0.0,
                                intentional_amplitude_mm=0.0, exposure=0.5)
-    instrument = simulate._instruments(scene)[0]
+    instrument = make_instruments(scene)[0]
     frames = np.arange(30, 270)
     offsets = np.linspace(-0.25, 0.25, 21)
     exposed = np.mean([[instrument.pose_at(f, o)[1] for f in frames] for o in offsets], axis=0)
@@ -386,7 +388,7 @@ def test_exposure_averages_a_sinusoidal_tremor_by_its_sinc():
     ratio = np.linalg.norm(exposed - exposed.mean(0)) / np.linalg.norm(tremor)
     assert ratio == pytest.approx(np.sinc(scene.tremor_freq_hz * 0.5 / scene.fps), abs=0.01)
     # The poses a frame is drawn at average a motion as the open shutter does, however few they are.
-    renderer = simulate.Renderer(scene)
+    renderer = Renderer(scene)
     for frame in range(0, 300, 7):
         offsets, _ = renderer._exposure_offsets(frame, "left")
         assert len(offsets) % 2 == 1 and offsets[len(offsets) // 2] == pytest.approx(0.0, abs=1e-12)
@@ -431,7 +433,7 @@ def test_calibration_views(session):
 def test_render_calibration_views_alone(tmp_path):
     scene = simulate.scene_for("manual", 4, image_size=(1200, 900), n_calibration_views=4, n_partial_views=1,
                                n_one_camera_views=0)
-    info = simulate.render_calibration_views(tmp_path, scene)
+    info = render_calibration_views(tmp_path, scene)
     image = io.read_image(tmp_path / "Left_Imgs" / "1.png", grey=True)
     assert image.shape == (900, 1200)
     found, corners = cv2.findChessboardCorners(image, (9, 6))
@@ -460,8 +462,8 @@ def test_deterministic(tmp_path):
         assert (dir_a / rel).read_bytes() == (dir_b / rel).read_bytes(), rel
     for side in ("left", "right"):
         assert (dir_a / f"{side}_video.avi").read_bytes() == (dir_b / f"{side}_video.avi").read_bytes()
-    other = simulate.Renderer(simulate.scene_for("manual", 8, n_frames=12))
-    same = simulate.Renderer(simulate.scene_for("manual", 7, n_frames=12))
+    other = Renderer(simulate.scene_for("manual", 8, n_frames=12))
+    same = Renderer(simulate.scene_for("manual", 7, n_frames=12))
     assert not np.allclose(other.T_to_first, same.T_to_first)
     assert not np.array_equal(other.render(3, "left")["image"], same.render(3, "left")["image"])
     np.testing.assert_allclose(same.T_to_first, truth_a["T_to_first"])
@@ -498,7 +500,7 @@ def test_second_instrument_and_lossless_codec(tmp_path):
     frames = [frame for _, frame in io.iter_video(session_dir / "left_video.avi")]
     assert len(frames) == 30 and all(frame is not None for frame in frames)
     # FFV1 is lossless: the decoded frame is the rendered frame, bit for bit.
-    renderer = simulate.Renderer(simulate.scene_for("manual", 5, n_frames=30, n_calibration_views=3,
+    renderer = Renderer(simulate.scene_for("manual", 5, n_frames=30, n_calibration_views=3,
                                                     n_partial_views=1, second_instrument=True, codec="FFV1"))
     np.testing.assert_array_equal(frames[0], renderer.render(0, "left", rng=renderer.noise_rng())["image"])
 
@@ -514,7 +516,7 @@ def test_jpeg_quality_reaches_the_video(tmp_path):
 
 def test_the_shaft_is_shaded_across_its_whole_width():
     """Each strip of the shaft is full width from the tip on; only the cone narrows (the flanks were once black)."""
-    renderer = simulate.Renderer(simulate.Scene(seed=4, n_frames=2))
+    renderer = Renderer(simulate.Scene(seed=4, n_frames=2))
     instrument = renderer.instruments[0]
     for side in ("left", "right"):
         camera = renderer.cameras[side]
