@@ -31,12 +31,27 @@ def paths():
 def test_trajectory_and_tremor_free(tmp_path, paths):
     _png(plots.trajectory_figure(tmp_path / "a.png", paths["xyz_raw"], paths["xyz"], FPS, truth_xyz=paths["lowpass"],
                                  title="S01"))
-    _png(plots.tremor_free_figure(tmp_path / "b.png", paths["xyz"], paths["lowpass"], FPS, cutoff_hz=2.0))
+    _png(plots.tremor_free_figure(tmp_path / "b.png", paths["xyz"], paths["lowpass"], FPS, cutoff_hz=2.0,
+                                  truth_xyz=paths["lowpass"]))
     with pytest.raises(ValueError, match=r"xyz: expected shape \(n, 3\), got \(90, 2\)"):
         plots.trajectory_figure(tmp_path / "c.png", paths["xyz_raw"], paths["xyz"][:, :2], FPS)
     with pytest.raises(ValueError, match="same number of frames"):
         plots.tremor_free_figure(tmp_path / "d.png", paths["xyz"], paths["lowpass"][:-1], FPS)
     assert not (tmp_path / "c.png").exists()
+
+
+def test_the_truth_is_drawn_at_the_measurement_s_mean_offset(paths):
+    truth = paths["xyz"] - [1.2, -0.4, 0.05] + 0.01 * paths["t"][:, None]
+    measured = paths["xyz"].copy()
+    measured[10:20] = np.nan
+    shifted, label = plots.truth_at_mean_offset(measured, truth)
+    tracked = np.isfinite(measured).all(axis=1)
+    np.testing.assert_allclose((measured - shifted)[tracked].mean(axis=0), 0, atol=1e-12)
+    offset = np.array([1.2, -0.4, 0.05]) - 0.01 * paths["t"][tracked].mean()
+    np.testing.assert_allclose(shifted - truth, np.broadcast_to(offset, truth.shape), atol=1e-12)
+    assert label == "truth + mean offset ({:+.2f}, {:+.2f}, {:+.2f}) mm".format(*offset)
+    unmoved, plain = plots.truth_at_mean_offset(np.full_like(truth, np.nan), truth)
+    assert unmoved is truth and plain == "truth"
 
 
 def _camera_motion(n):

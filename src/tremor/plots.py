@@ -143,6 +143,32 @@ def _label3d(ax) -> None:
     ax.set_zlabel("z (mm)")
 
 
+def truth_at_mean_offset(xyz: np.ndarray, truth_xyz: np.ndarray) -> tuple[np.ndarray, str]:
+    """The truth moved onto the measurement by their mean difference, and a legend saying by how much.
+
+    The measured centroid is that of the dots the model holds, in the calibration's scale: a dot never seen,
+    or a focal length 0.5 % off, moves it by up to a millimetre, which would hide the path's shape.
+
+    Parameters
+    ----------
+    xyz, truth_xyz : (n_frames, 3) ndarray
+        Measured and true paths, mm; NaN where not tracked.
+
+    Returns
+    -------
+    shifted : (n_frames, 3) ndarray
+        ``truth_xyz`` plus the mean of ``xyz - truth_xyz`` over the frames where both are finite (unmoved when
+        there are none).
+    label : str
+    """
+    difference = xyz - truth_xyz
+    both = np.isfinite(difference).all(axis=1)
+    if not both.any():
+        return truth_xyz, "truth"
+    offset = difference[both].mean(axis=0)
+    return truth_xyz + offset, "truth + mean offset ({:+.2f}, {:+.2f}, {:+.2f}) mm".format(*offset)
+
+
 def trajectory_figure(
     path: str | Path,
     xyz_raw: np.ndarray,
@@ -179,7 +205,8 @@ def trajectory_figure(
     _path3d(ax, xyz_raw, color="0.6", lw=0.8, label="raw (camera moves)")
     _path3d(ax, xyz, color="tab:green", lw=1.0, label="stabilised")
     if truth_xyz is not None:
-        _path3d(ax, truth_xyz, color="k", lw=0.8, ls="--", label="truth")
+        truth_xyz, truth_label = truth_at_mean_offset(xyz, truth_xyz)
+        _path3d(ax, truth_xyz, color="k", lw=0.8, ls="--", label=truth_label)
     _label3d(ax)
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title("instrument centroid, frame 0's left-camera coordinates")
@@ -237,7 +264,8 @@ def tremor_free_figure(
     _path3d(ax, xyz, color="tab:green", lw=0.8, label="measured")
     _path3d(ax, lowpass_xyz, color="tab:purple", lw=2.0, label=smooth)
     if truth_xyz is not None:
-        _path3d(ax, truth_xyz, color="k", lw=0.8, ls="--", label="truth")
+        truth_xyz, truth_label = truth_at_mean_offset(xyz, truth_xyz)
+        _path3d(ax, truth_xyz, color="k", lw=0.8, ls="--", label=truth_label)
     _label3d(ax)
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title("stabilised instrument path")
