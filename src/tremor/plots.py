@@ -146,8 +146,9 @@ def _label3d(ax) -> None:
 def truth_at_mean_offset(xyz: np.ndarray, truth_xyz: np.ndarray) -> tuple[np.ndarray, str]:
     """The truth moved onto the measurement by their mean difference, and a legend saying by how much.
 
-    The measured centroid is that of the dots the model holds, in the calibration's scale: a dot never seen,
-    or a focal length 0.5 % off, moves it by up to a millimetre, which would hide the path's shape.
+    The measured path lies in the calibrated cameras' coordinates: a principal point 40 px off (a
+    near-telecentric microscope barely shows it) moves the whole scene 2.4 mm across at 185 mm, which would
+    hide the path's shape (a dot never seen moves the model's centroid too).
 
     Parameters
     ----------
