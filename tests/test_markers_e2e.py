@@ -38,8 +38,8 @@ def session(tmp_path_factory):
     order = np.array([np.bincount(label[ok, i], minlength=true.shape[1]).argmax() for i in range(true.shape[1])])
     estimate, matched = points["background"][ok], true[ok][:, order]
     alignment = rigid.fit_rigid(estimate.reshape(-1, 3), matched.reshape(-1, 3))
-    return {"truth": truth, "scene": truth_attrs["params"], "rig": rig, "points": points, "detections": detections, "ok": ok, "label": label,
-            "order": order, "alignment": alignment}
+    return {"truth": truth, "scene": truth_attrs["params"], "rig": rig, "points": points, "detections": detections,
+            "ok": ok, "label": label, "order": order, "alignment": alignment}
 
 
 def _centre_error_px(session, kind: str) -> float:
