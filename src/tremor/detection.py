@@ -768,11 +768,11 @@ def _measure(
             half_area = (inside[split] & side).sum(axis=(1, 2)).astype(float)
             half_good = (half_area >= smallest[split]) & (half_area <= limits["area_max"][split]) & (half_weight > 0)
             halves.append((half_x, half_y, half_area, half_good))
-        (first_x, first_y, first_area, first_good), (half_x, half_y, half_area, half_good) = halves
-        both = first_good & half_good  # else the blob stays as it was measured
+        (first_x, first_y, first_area, first_good), (second_x, second_y, second_area, second_good) = halves
+        both = first_good & second_good  # else the blob stays as it was measured
         split = split[both]
         x[split], y[split], area[split], good[split] = first_x[both], first_y[both], first_area[both], True
-        second = (split, half_x[both], half_y[both], half_area[both], score[split].astype(float))
+        second = (split, second_x[both], second_y[both], second_area[both], score[split].astype(float))
     return x, y, area.astype(float), score.astype(float), good, second
 
 
